@@ -1,0 +1,85 @@
+"""Rule-based baseline: a thermostat with deadband per zone, a price- and PV-driven battery, and the
+diesel generator only when the grid is out and the battery cannot carry the load."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from twin.forecast import Forecast
+from twin.interface import Observation, Setpoints
+
+from .base import Controller, register
+
+__all__ = ["RuleBasedController"]
+
+
+@register
+class RuleBasedController(Controller):
+    """Thermostat, battery and generator rules.
+
+    - Zones: cooling at full flow from ``setpoint + deadband/2`` until ``setpoint - deadband/2``, held
+      in between (hysteresis). The setpoint is the scenario's during occupied slots and ``precool_slots``
+      before them, and ``unoccupied upper bound - 1 K`` otherwise.
+    - Battery: charges with PV surplus and at the cheapest third of the next day's prices, discharges to
+      cover the net load at the dearest third; before an announced outage it charges fully; islanded it
+      carries the net load.
+    - Generator: only while islanded, when the battery's SOC is below ``dg_soc_on`` or the net load
+      exceeds the battery's power; then it runs at the net load left over (within its limits).
+    """
+
+    name = "rule"
+    horizon = 48
+
+    def __init__(self, deadband_k: float = 1.0, precool_slots: int = 2, cheap_quantile: float = 1 / 3,
+                 dear_quantile: float = 2 / 3, dg_soc_on: float = 0.3):
+        super().__init__()
+        if not deadband_k > 0:
+            raise ValueError(f"rule: deadband_k must be > 0, got {deadband_k}")
+        self.deadband_k = deadband_k
+        self.precool_slots = precool_slots
+        self.cheap_quantile = cheap_quantile
+        self.dear_quantile = dear_quantile
+        self.dg_soc_on = dg_soc_on
+
+    def reset(self, scenario, seed=None) -> None:
+        super().reset(scenario, seed)
+        self.cooling = np.zeros(scenario.n_zones, bool)
+
+    def act(self, observation: Observation, forecast: Forecast) -> Setpoints:
+        p = self.params
+        sc = self.scenario
+        t = np.asarray(observation.zone_temperature_c, float)
+        soon = forecast.occupied[: self.precool_slots + 1].any()
+        sp = sc.comfort.setpoint_c if soon else sc.comfort.unoccupied_c[1] - 1.0
+        half = 0.5 * self.deadband_k
+        self.cooling = np.where(t >= sp + half, True, np.where(t <= sp - half, False, self.cooling))
+        flow = np.where(self.cooling, p.hvac.flow_hi, p.hvac.flow_lo)
+
+        bt = p.battery
+        hvac_est = observation.hvac_kw if observation.hvac_kw > 0 else 0.0
+        if self.cooling.any() and hvac_est == 0.0:
+            hvac_est = 0.5 * p.hvac.fan_coefficient_kw_s2_kg2 * flow.sum() ** 2 + 3.0
+        net = forecast.non_hvac_kw[0] + hvac_est - forecast.pv_kw[0]
+        prices = forecast.price_rs_per_kwh[: p.slots_per_day]
+        cheap = np.quantile(prices, self.cheap_quantile)
+        dear = np.quantile(prices, self.dear_quantile)
+        price = forecast.price_rs_per_kwh[0]
+        dg = 0.0
+        if not observation.grid_available:
+            battery = -net
+            if observation.soc < self.dg_soc_on or net > bt.max_discharge_kw:
+                dg = float(np.clip(net if observation.soc < self.dg_soc_on else net - bt.max_discharge_kw,
+                                   p.diesel.min_kw, p.diesel.rated_kw))
+                battery = dg - net
+        elif not forecast.grid_available[: 6].all():
+            battery = bt.max_charge_kw
+        elif net < 0:
+            battery = min(-net, bt.max_charge_kw)
+        elif price <= cheap and price < dear:
+            battery = bt.max_charge_kw
+        elif price >= dear and price > cheap:
+            battery = -min(net, bt.max_discharge_kw)
+        else:
+            battery = 0.0
+        self.diagnostics = {"setpoint_c": sp, "zones_cooling": int(self.cooling.sum())}
+        return Setpoints(flow, float(battery), dg)

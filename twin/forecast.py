@@ -1,0 +1,130 @@
+"""Forecasts of weather, PV, loads and prices over a controller's horizon, with seeded errors.
+
+The error models follow BOPTEST's approach: errors are AR(1) processes over the lead time, so they
+start small and grow towards a stationary level, and they are drawn from a generator seeded by
+(seed, date, slot) so a forecast is reproducible and independent of which other forecasts were asked.
+
+========= ================================ ===================================== ====================
+level     outdoor temperature (additive)   irradiance, PV, solar gains (relative) price (relative)
+========= ================================ ===================================== ====================
+none      0                                0                                     0
+low       0.15 K per slot, phi 0.9         0.04 per slot, phi 0.85               0.02, phi 0.9
+medium    0.30 K                           0.08                                  0.05
+high      0.60 K                           0.15                                  0.10
+========= ================================ ===================================== ====================
+
+Stationary standard deviations are sigma / sqrt(1 - phi^2): about 0.34 / 0.69 / 1.4 K for temperature.
+Internal gains and the non-HVAC load are forecast by the nominal office schedule: the realised day's
+random factors are never in a forecast. Published tariffs are known exactly; synthetic real-time prices
+get the price error when ``forecast.price_error`` is true. Outages are in the forecast only when
+``forecast.outages_announced`` is true.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from dataclasses import dataclass
+
+import numpy as np
+
+from .scenario import FORECAST_ERROR_LEVELS, Scenario
+from .world import World
+
+__all__ = ["Forecast", "Forecaster", "ERROR_LEVELS"]
+
+#: level -> (temperature sigma [K], phi), (irradiance sigma [-], phi), (price sigma [-], phi)
+ERROR_LEVELS = {
+    "none": ((0.0, 0.9), (0.0, 0.85), (0.0, 0.9)),
+    "low": ((0.15, 0.9), (0.04, 0.85), (0.02, 0.9)),
+    "medium": ((0.30, 0.9), (0.08, 0.85), (0.05, 0.9)),
+    "high": ((0.60, 0.9), (0.15, 0.85), (0.10, 0.9)),
+}
+assert set(ERROR_LEVELS) == set(FORECAST_ERROR_LEVELS)
+
+
+@dataclass(frozen=True)
+class Forecast:
+    """Slot-mean forecasts over ``horizon`` slots starting with the current slot (lead 0)."""
+
+    date: dt.date
+    slot: int
+    horizon: int
+    slot_s: int
+    error: str
+    outdoor_c: np.ndarray                # (H,) [C]
+    ghi_w_m2: np.ndarray                 # (H,) [W/m2]
+    pv_kw: np.ndarray                    # (H,) available PV [kW]
+    solar_gains_kw: np.ndarray           # (H, n) [kW]
+    internal_gains_kw: np.ndarray        # (H, n) nominal schedule [kW]
+    non_hvac_kw: np.ndarray              # (H,) nominal [kW]
+    price_rs_per_kwh: np.ndarray         # (H,) [Rs/kWh]
+    sell_price_rs_per_kwh: np.ndarray    # (H,) [Rs/kWh]
+    grid_available: np.ndarray           # (H,) bool
+    occupied: np.ndarray                 # (H,) bool
+    comfort_lower_c: np.ndarray          # (H,) [C]
+    comfort_upper_c: np.ndarray          # (H,) [C]
+
+    @property
+    def gains_kw(self) -> np.ndarray:
+        """Solar plus internal gains per zone. [kW], (H, n)"""
+        return self.solar_gains_kw + self.internal_gains_kw
+
+    def as_dict(self) -> dict:
+        out = {}
+        for k, v in self.__dict__.items():
+            out[k] = v.tolist() if isinstance(v, np.ndarray) else (v.isoformat() if isinstance(v, dt.date) else v)
+        return out
+
+
+def _ar1(rng: np.random.Generator, n: int, sigma: float, phi: float) -> np.ndarray:
+    if sigma == 0:
+        return np.zeros(n)
+    w = rng.standard_normal(n) * sigma
+    e = np.empty(n)
+    acc = 0.0
+    for i in range(n):
+        acc = phi * acc + w[i]
+        e[i] = acc
+    return e
+
+
+class Forecaster:
+    """Answers "weather, loads and price for the next H slots" for a scenario's world."""
+
+    def __init__(self, world: World, error: str | None = None, seed: int | None = None):
+        sc: Scenario = world.scenario
+        self.world = world
+        self.error = sc.forecast.error if error is None else error
+        if self.error not in ERROR_LEVELS:
+            raise ValueError(f"forecast error must be one of {tuple(ERROR_LEVELS)}, got {self.error!r}")
+        self.seed = sc.forecast.seed if seed is None else int(seed)
+        self.price_error = sc.forecast.price_error and sc.price.source == "iex-synthetic"
+        self.outages_announced = sc.forecast.outages_announced
+
+    def forecast(self, date: dt.date, slot: int, horizon: int) -> Forecast:
+        if horizon < 1:
+            raise ValueError(f"forecast horizon must be >= 1 slot, got {horizon}")
+        truth = self.world.horizon(date, slot, horizon)
+        (st, pt), (si, pi), (sp, pp) = ERROR_LEVELS[self.error]
+        rng = np.random.default_rng([self.seed, date.toordinal(), int(slot)])
+        e_t = _ar1(rng, horizon, st, pt)
+        e_i = _ar1(rng, horizon, si, pi)
+        e_p = _ar1(rng, horizon, sp, pp)
+        solar_factor = np.clip(1.0 + e_i, 0.0, None)
+        price_factor = np.clip(1.0 + e_p, 0.05, None) if self.price_error else np.ones(horizon)
+        grid = truth["grid_available"] if self.outages_announced else np.ones(horizon, bool)
+        return Forecast(
+            date=date, slot=int(slot), horizon=int(horizon), slot_s=self.world.params.slot_s, error=self.error,
+            outdoor_c=truth["outdoor_c"] + e_t,
+            ghi_w_m2=truth["ghi_w_m2"] * solar_factor,
+            pv_kw=truth["pv_kw"] * solar_factor,
+            solar_gains_kw=truth["solar_gains_kw"] * solar_factor[:, None],
+            internal_gains_kw=truth["internal_gains_nominal_kw"],
+            non_hvac_kw=truth["non_hvac_nominal_kw"],
+            price_rs_per_kwh=truth["price_rs_per_kwh"] * price_factor,
+            sell_price_rs_per_kwh=truth["sell_price_rs_per_kwh"] * price_factor,
+            grid_available=grid.copy(),
+            occupied=truth["occupied"].copy(),
+            comfort_lower_c=truth["comfort_lower_c"].copy(),
+            comfort_upper_c=truth["comfort_upper_c"].copy(),
+        )

@@ -1,0 +1,176 @@
+"""Key performance indicators of a run, computed from its trajectory alone (definitions in docs/kpi.md).
+
+BOPTEST-style: thermal discomfort ``tdis`` [K h] against the time-varying comfort band, energy, cost,
+peak import; microgrid figures: import and export, fuel, battery throughput and equivalent full cycles,
+PV self-consumption, curtailment, unserved energy; and the paper's metrics: mean and standard deviation
+of HVAC power and of the zone-average temperature, and its "RMSE" (a band-violation measure, see
+:func:`paper_rmse`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .trajectory import Trajectory
+
+__all__ = ["compute_kpis", "band_violation_k", "discomfort_kh", "paper_rmse", "KPI_UNITS", "format_kpi_table"]
+
+PAPER_BAND_C = (19.0, 25.0)
+PAPER_CHUNK_SLOTS = 6  # three hours of 30-minute slots
+
+#: KPI name -> (unit, one-line meaning); the order is the table's order.
+KPI_UNITS = {
+    "cost_rs": ("Rs", "grid import cost - export revenue + diesel fuel cost"),
+    "tdis_kh": ("K h", "thermal discomfort, summed over zones"),
+    "tdis_per_zone_kh": ("K h", "thermal discomfort, mean over zones"),
+    "energy_kwh": ("kWh", "served electrical load (HVAC + other)"),
+    "hvac_energy_kwh": ("kWh", "HVAC electrical energy (fan + chiller)"),
+    "peak_import_kw": ("kW", "largest slot-mean grid import"),
+    "grid_import_kwh": ("kWh", "energy bought"),
+    "grid_export_kwh": ("kWh", "energy sold"),
+    "import_cost_rs": ("Rs", "cost of energy bought"),
+    "export_revenue_rs": ("Rs", "revenue of energy sold"),
+    "fuel_cost_rs": ("Rs", "diesel fuel cost"),
+    "dg_fuel_l": ("L", "diesel fuel burnt"),
+    "dg_energy_kwh": ("kWh", "generator energy delivered"),
+    "battery_throughput_kwh": ("kWh", "charge plus discharge energy at the bus"),
+    "battery_cycles": ("-", "equivalent full cycles: throughput / (2 capacity)"),
+    "battery_loss_kwh": ("kWh", "conversion and self-discharge losses"),
+    "pv_energy_kwh": ("kWh", "PV energy available"),
+    "pv_self_consumption": ("-", "share of available PV used on site (not exported, not curtailed)"),
+    "pv_curtailed_kwh": ("kWh", "PV energy curtailed"),
+    "unserved_kwh": ("kWh", "load that could not be served"),
+    "hvac_power_mean_kw": ("kW", "paper: mean of slot HVAC power"),
+    "hvac_power_std_kw": ("kW", "paper: standard deviation of slot HVAC power"),
+    "temperature_mean_c": ("C", "paper: mean of the zone-average temperature"),
+    "temperature_std_c": ("C", "paper: standard deviation of the zone-average temperature"),
+    "paper_rmse_k": ("K", "paper's 'RMSE': mean over 3-h chunks of the RMS band violation (19-25 C)"),
+    "paper_rmse_std_k": ("K", "standard deviation of the chunk values of the paper's 'RMSE'"),
+    "slots": ("-", "slots simulated"),
+}
+
+
+def band_violation_k(temperature_c, lower_c, upper_c) -> np.ndarray:
+    """max(T - upper, lower - T, 0), broadcast. [K]"""
+    t = np.asarray(temperature_c, float)
+    return np.maximum(np.maximum(t - upper_c, lower_c - t), 0.0)
+
+
+def discomfort_kh(start_c, end_c, lower_c, upper_c, slot_h: float) -> np.ndarray:
+    """Per-zone discomfort [K h]: trapezoidal integral of the band violation over each slot, from the zone
+    temperatures at the start and end of the slot against that slot's band.
+
+    start_c, end_c : (slots, n); lower_c, upper_c : (slots,). Returns (n,).
+    """
+    lo, hi = np.asarray(lower_c)[:, None], np.asarray(upper_c)[:, None]
+    v = 0.5 * (band_violation_k(start_c, lo, hi) + band_violation_k(end_c, lo, hi))
+    return v.sum(axis=0) * slot_h
+
+
+def paper_rmse(temperature_c, *, band=PAPER_BAND_C, chunk=PAPER_CHUNK_SLOTS):
+    """The paper's "RMSE" of temperature (paper-code-notes.md), exactly.
+
+    v_s = mean over zones of max(T_z,s - 25, 19 - T_z,s, 0) for each slot s; the root mean square of v
+    within each 3-hour chunk of 6 slots; the mean of the chunk values. A trailing partial chunk is dropped.
+
+    Parameters
+    ----------
+    temperature_c : (slots, n) zone temperatures at the slot samples (the end of each slot). [C]
+
+    Returns
+    -------
+    (mean, std, chunk_values (chunks,), per_zone_chunks (chunks, n)) in K.
+    """
+    t = np.asarray(temperature_c, float)
+    viol = band_violation_k(t, band[0], band[1])
+    n_chunks = t.shape[0] // chunk
+    if n_chunks == 0:
+        return float("nan"), float("nan"), np.zeros(0), np.zeros((0, t.shape[1]))
+    viol = viol[: n_chunks * chunk]
+    v = viol.mean(axis=1).reshape(n_chunks, chunk)
+    values = np.sqrt((v**2).mean(axis=1))
+    per_zone = np.sqrt((viol.reshape(n_chunks, chunk, -1) ** 2).mean(axis=1))
+    return float(values.mean()), float(values.std()), values, per_zone
+
+
+def compute_kpis(traj: Trajectory) -> dict[str, float]:
+    """All KPIs of a trajectory (see :data:`KPI_UNITS`), as plain floats."""
+    slot_h = float(traj.meta["slot_s"]) / 3600.0
+    cap = float(traj.meta["battery_capacity_kwh"])
+    c = traj.columns
+
+    def energy(name):
+        return float(np.sum(c[name]) * slot_h)
+
+    start, end = traj.zones("zone_temperature_start_c"), traj.zones("zone_temperature_c")
+    tdis = discomfort_kh(start, end, c["comfort_lower_c"], c["comfort_upper_c"], slot_h)
+    pv_used, export = np.asarray(c["pv_used_kw"]), np.asarray(c["grid_export_kw"])
+    pv_avail = energy("pv_available_kw")
+    pv_exported = np.minimum(pv_used, export).sum() * slot_h
+    pv_self = (pv_used.sum() * slot_h - pv_exported) / pv_avail if pv_avail > 0 else float("nan")
+    throughput = energy("battery_charge_kw") + energy("battery_discharge_kw")
+    avg_t = end.mean(axis=1)
+    rmse, rmse_std, _, _ = paper_rmse(end)
+    out = {
+        "cost_rs": float(np.sum(c["cost_rs"])),
+        "tdis_kh": float(tdis.sum()),
+        "tdis_per_zone_kh": float(tdis.mean()),
+        "energy_kwh": energy("hvac_kw") + energy("non_hvac_kw"),
+        "hvac_energy_kwh": energy("hvac_kw"),
+        "peak_import_kw": float(np.max(c["grid_import_kw"])),
+        "grid_import_kwh": energy("grid_import_kw"),
+        "grid_export_kwh": energy("grid_export_kw"),
+        "import_cost_rs": float(np.sum(c["import_cost_rs"])),
+        "export_revenue_rs": float(np.sum(c["export_revenue_rs"])),
+        "fuel_cost_rs": float(np.sum(c["fuel_cost_rs"])),
+        "dg_fuel_l": float(np.sum(c["dg_fuel_l"])),
+        "dg_energy_kwh": energy("dg_kw"),
+        "battery_throughput_kwh": throughput,
+        "battery_cycles": throughput / (2.0 * cap),
+        "battery_loss_kwh": energy("battery_loss_kw"),
+        "pv_energy_kwh": pv_avail,
+        "pv_self_consumption": float(pv_self),
+        "pv_curtailed_kwh": energy("pv_curtailed_kw"),
+        "unserved_kwh": energy("unserved_kw"),
+        "hvac_power_mean_kw": float(np.mean(c["hvac_kw"])),
+        "hvac_power_std_kw": float(np.std(c["hvac_kw"])),
+        "temperature_mean_c": float(avg_t.mean()),
+        "temperature_std_c": float(avg_t.std()),
+        "paper_rmse_k": rmse,
+        "paper_rmse_std_k": rmse_std,
+        "slots": float(len(traj)),
+    }
+    for z, v in zip(traj.zone_names, tdis, strict=True):
+        out[f"tdis_kh.{z}"] = float(v)
+    return out
+
+
+def format_kpi_table(kpis: dict[str, dict[str, float]] | dict[str, float], title: str = "") -> str:
+    """A readable table: one column per run (``{run: kpis}``) or a single run."""
+    if kpis and not isinstance(next(iter(kpis.values())), dict):
+        kpis = {"value": kpis}  # type: ignore[assignment]
+    runs = list(kpis)
+    names = [k for k in KPI_UNITS if all(k in kpis[r] for r in runs)]
+    w0 = max(len(n) for n in names) + 2
+    widths = [max(12, len(r) + 2) for r in runs]
+    lines = []
+    if title:
+        lines.append(title)
+    lines.append(f"{'kpi':<{w0}}{'unit':<6}" + "".join(f"{r:>{w}}" for r, w in zip(runs, widths, strict=True)))
+    lines.append("-" * len(lines[-1]))
+    for n in names:
+        unit = KPI_UNITS[n][0]
+        cells = "".join(f"{_fmt(kpis[r][n]):>{w}}" for r, w in zip(runs, widths, strict=True))
+        lines.append(f"{n:<{w0}}{unit:<6}{cells}")
+    return "\n".join(lines)
+
+
+def _fmt(x: float) -> str:
+    if x != x:
+        return "nan"
+    a = abs(x)
+    if a >= 1000:
+        return f"{x:,.0f}"
+    if a >= 10:
+        return f"{x:.1f}"
+    return f"{x:.3f}"

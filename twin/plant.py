@@ -1,0 +1,317 @@
+"""The plant orchestrator: one 30-minute control slot of a batch of buildings with their microgrids.
+
+Within a slot the commands are held; the plant integrates over sub-steps (default 5 minutes) on which
+the exogenous inputs (outdoor temperature, gains, PV, non-HVAC load) are piecewise constant. On each
+sub-step the bus balances exactly::
+
+    import - export + pv_used + dg + discharge - charge = hvac + non_hvac        (served loads)
+
+in this order of resort: the grid within its limits (zero while islanded); then the battery departs from
+its command within its feasible range (it is the grid-forming unit when the grid cannot balance); then,
+on a deficit, HVAC load is shed (airflows scaled down, so the zones see it) and then other load, both
+reported as unserved energy; on a surplus, PV is curtailed and then the generator is throttled. Nothing
+is absorbed silently: every departure from a command is an output.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from . import battery as bat
+from . import diesel as dg
+from .params import PlantParams
+from .thermal import chiller_power_kw, fan_power_kw, zone_input_k_s, zone_transition
+
+__all__ = ["PlantState", "Command", "SlotInputs", "SlotResult", "CommandError", "step_slot", "validate_command"]
+
+
+class CommandError(ValueError):
+    """A command that cannot be applied (NaN, inf or wrong shape); the message names field and building."""
+
+
+@dataclass
+class PlantState:
+    """State of a batch of plants at a slot boundary."""
+
+    zone_temperature_c: np.ndarray
+    """(B, n) zone temperatures. [C]"""
+    soc: np.ndarray
+    """(B,) battery state of charge. [-]"""
+    dg_power_kw: np.ndarray
+    """(B,) diesel generator output (the lag state). [kW]"""
+
+    @property
+    def batch(self) -> int:
+        return self.zone_temperature_c.shape[0]
+
+    def copy(self) -> PlantState:
+        return PlantState(self.zone_temperature_c.copy(), self.soc.copy(), self.dg_power_kw.copy())
+
+
+@dataclass
+class Command:
+    """Supervisory setpoints for one slot, for a batch of buildings."""
+
+    flow_kg_s: np.ndarray
+    """(B, n) supply airflow per zone. [kg/s]"""
+    battery_kw: np.ndarray
+    """(B,) battery power at the bus, positive charging. [kW]"""
+    dg_kw: np.ndarray
+    """(B,) diesel generator power command. [kW]"""
+
+
+@dataclass
+class SlotInputs:
+    """Exogenous inputs of one slot, S sub-steps, for a batch of buildings."""
+
+    outdoor_c: np.ndarray
+    """(B, S) outdoor air temperature. [C]"""
+    gains_kw: np.ndarray
+    """(B, S, n) internal plus solar heat gains per zone. [kW]"""
+    non_hvac_kw: np.ndarray
+    """(B, S) electrical load other than the HVAC. [kW]"""
+    pv_available_kw: np.ndarray
+    """(B, S) PV output available before curtailment. [kW]"""
+    price_rs_per_kwh: np.ndarray
+    """(B,) buying price v_t. [Rs/kWh]"""
+    sell_price_rs_per_kwh: np.ndarray
+    """(B,) selling price sigma v_t. [Rs/kWh]"""
+    grid_available: np.ndarray
+    """(B,) False while islanded (outage). [-]"""
+
+
+@dataclass
+class SlotResult:
+    """What happened in a slot, per building: mean powers over the slot [kW] unless the name says."""
+
+    zone_temperature_c: np.ndarray          # (B, n) at the end of the slot [C]
+    zone_temperature_mean_c: np.ndarray     # (B, n) time mean over the slot [C]
+    flow_kg_s: np.ndarray                   # (B, n) applied mean airflow [kg/s]
+    flow_clip_kg_s: np.ndarray              # (B, n) command minus applied, from the bounds [kg/s]
+    hvac_fan_kw: np.ndarray
+    hvac_chiller_kw: np.ndarray
+    hvac_kw: np.ndarray                     # served HVAC power (fan + chiller)
+    hvac_shed_kw: np.ndarray                # HVAC demand not served (airflow scaled down)
+    non_hvac_kw: np.ndarray                 # served non-HVAC load
+    non_hvac_shed_kw: np.ndarray            # non-HVAC demand not served
+    unserved_kw: np.ndarray                 # hvac_shed + non_hvac_shed
+    pv_available_kw: np.ndarray
+    pv_used_kw: np.ndarray
+    pv_curtailed_kw: np.ndarray
+    battery_command_kw: np.ndarray          # as sent (+ charge)
+    battery_kw: np.ndarray                  # applied (+ charge)
+    battery_charge_kw: np.ndarray
+    battery_discharge_kw: np.ndarray
+    battery_limit_clip_kw: np.ndarray       # command minus the feasible value (power and SOC limits)
+    battery_balance_kw: np.ndarray          # applied minus feasible: the battery balancing the bus
+    battery_loss_kw: np.ndarray             # conversion and self-discharge losses
+    soc: np.ndarray                         # at the end of the slot [-]
+    dg_command_kw: np.ndarray
+    dg_setpoint_kw: np.ndarray              # after the on/off and min/max rule
+    dg_kw: np.ndarray                       # delivered
+    dg_throttled_kw: np.ndarray             # lag output not needed by the bus
+    dg_state_kw: np.ndarray                 # lag state at the end of the slot
+    dg_fuel_l: np.ndarray                   # fuel over the slot [L]
+    grid_import_kw: np.ndarray
+    grid_export_kw: np.ndarray
+    grid_available: np.ndarray
+    price_rs_per_kwh: np.ndarray
+    sell_price_rs_per_kwh: np.ndarray
+    import_cost_rs: np.ndarray
+    export_revenue_rs: np.ndarray
+    fuel_cost_rs: np.ndarray
+    cost_rs: np.ndarray                     # import cost - export revenue + fuel cost, over the slot [Rs]
+
+    def as_dict(self) -> dict[str, np.ndarray]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+def validate_command(command: Command, batch: int, n_zones: int) -> None:
+    """Reject commands that are not finite or not of shape (B, n) / (B,); name what is wrong."""
+    for name, shape in (("flow_kg_s", (batch, n_zones)), ("battery_kw", (batch,)), ("dg_kw", (batch,))):
+        v = np.asarray(getattr(command, name), float)
+        if v.shape != shape:
+            raise CommandError(f"command.{name} must have shape {shape}, got {v.shape}")
+        bad = ~np.isfinite(v)
+        if bad.any():
+            where = np.argwhere(bad)[0]
+            raise CommandError(
+                f"command.{name} must be finite, got {v[tuple(where)]!r} for building {int(where[0])}"
+                + (f", zone {int(where[1])}" if v.ndim == 2 else "")
+            )
+
+
+def step_slot(params: PlantParams, state: PlantState, command: Command, inputs: SlotInputs):
+    """Advance a batch of plants by one control slot.
+
+    Parameters
+    ----------
+    params : PlantParams
+    state : PlantState
+        State at the start of the slot (not modified).
+    command : Command
+        Setpoints for the slot. Out-of-range values are clipped and the clipped amount reported;
+        NaN or inf raise :class:`CommandError`.
+    inputs : SlotInputs
+        Exogenous inputs over the slot's sub-steps.
+
+    Returns
+    -------
+    (PlantState, SlotResult)
+    """
+    bld, hv, bt, ds, gr = params.building, params.hvac, params.battery, params.diesel, params.grid
+    nb, nz = state.zone_temperature_c.shape
+    validate_command(command, nb, nz)
+    n_sub, dt = params.substeps, float(params.substep_s)
+    dt_h = dt / 3600.0
+
+    flow_cmd = np.asarray(command.flow_kg_s, float)
+    flow = np.clip(flow_cmd, hv.flow_lo, hv.flow_hi)
+    bat_cmd = np.asarray(command.battery_kw, float)
+    dg_cmd = np.asarray(command.dg_kw, float)
+    dg_sp = dg.setpoint_kw(dg_cmd, ds)
+    running = dg_sp > 0
+    grid_ok = np.asarray(inputs.grid_available, bool)
+    imp_lim = np.where(grid_ok, gr.import_limit_kw, 0.0)
+    exp_lim = np.where(grid_ok, gr.export_limit_kw, 0.0)
+
+    phi, gamma = zone_transition(flow, bld, hv, dt)
+    fan_full = fan_power_kw(flow, hv)
+
+    t = np.array(state.zone_temperature_c, float)
+    soc = np.array(state.soc, float)
+    pdg = np.array(state.dg_power_kw, float)
+    zeros = np.zeros(nb)
+    acc = {k: zeros.copy() for k in (
+        "fan", "chiller", "hvac_shed", "nh", "nh_shed", "pv", "pv_used", "curt", "bat", "ch", "dis",
+        "bat_feas", "loss", "dg", "dg_thr", "fuel", "imp", "exp")}
+    flow_acc = np.zeros((nb, nz))
+    t_mean = np.zeros((nb, nz))
+
+    for s in range(n_sub):
+        tout = inputs.outdoor_c[:, s]
+        chil_full = chiller_power_kw(t, flow, tout, hv)
+        hvac_dem = fan_full + chil_full
+        nh = inputs.non_hvac_kw[:, s]
+        pv = inputs.pv_available_kw[:, s]
+        pdg_end, pdg_mean = dg.lag_step(pdg, dg_sp, ds, dt)
+        lo, hi = bat.feasible_power_kw(soc, bt, dt)
+        pb_feas = np.clip(bat_cmd, lo, hi)
+        pb = pb_feas.copy()
+
+        r = hvac_dem + nh + pb - pv - pdg_mean
+        imp = np.clip(r, 0.0, imp_lim)
+        exp = np.clip(-r, 0.0, exp_lim)
+        deficit = np.maximum(r - imp_lim, 0.0)
+        surplus = np.maximum(-r - exp_lim, 0.0)
+        # deficit: the battery discharges more, then HVAC is shed, then other load
+        extra = np.minimum(deficit, pb - lo)
+        pb -= extra
+        deficit -= extra
+        hvac_shed = np.minimum(deficit, hvac_dem)
+        nh_shed = deficit - hvac_shed
+        # surplus: the battery charges more, then PV is curtailed, then the generator throttled
+        extra = np.minimum(surplus, hi - pb)
+        pb += extra
+        surplus -= extra
+        curt = np.minimum(surplus, pv)
+        surplus -= curt
+        dg_thr = np.minimum(surplus, pdg_mean)
+        pdg_used = pdg_mean - dg_thr
+        pdg = np.where(dg_thr > 0, np.minimum(pdg_end, pdg_used), pdg_end)
+
+        # HVAC actually served: airflow scaled by alpha so that alpha^2 F + alpha X = served power
+        alpha = np.ones(nb)
+        shed = hvac_shed > 1e-12
+        flow_s, phi_s, gamma_s = flow, phi, gamma
+        fan_s, chil_s = fan_full, chil_full
+        if shed.any():
+            served = hvac_dem - hvac_shed
+            f_, x_ = fan_full[shed], chil_full[shed]
+            disc = np.sqrt(x_**2 + 4.0 * f_ * served[shed])
+            a = np.where(f_ > 1e-12, (disc - x_) / (2.0 * np.maximum(f_, 1e-12)),
+                         served[shed] / np.maximum(x_, 1e-12))
+            alpha[shed] = np.clip(a, 0.0, 1.0)
+            flow_s = flow * alpha[:, None]
+            phi_s, gamma_s = phi.copy(), gamma.copy()
+            phi_s[shed], gamma_s[shed] = zone_transition(flow_s[shed], bld, hv, dt)
+            fan_s, chil_s = fan_full * alpha**2, chil_full * alpha
+
+        b = zone_input_k_s(tout, flow_s, inputs.gains_kw[:, s, :], bld, hv)
+        t_next = np.einsum("bij,bj->bi", phi_s, t) + np.einsum("bij,bj->bi", gamma_s, b)
+        soc_next, loss = bat.battery_step(soc, pb, bt, dt)
+        fuel = dg.fuel_l(pdg_used, running, ds, dt)
+
+        acc["fan"] += fan_s
+        acc["chiller"] += chil_s
+        acc["hvac_shed"] += hvac_shed
+        acc["nh"] += nh - nh_shed
+        acc["nh_shed"] += nh_shed
+        acc["pv"] += pv
+        acc["pv_used"] += pv - curt
+        acc["curt"] += curt
+        acc["bat"] += pb
+        acc["bat_feas"] += pb_feas
+        acc["ch"] += np.maximum(pb, 0.0)
+        acc["dis"] += np.maximum(-pb, 0.0)
+        acc["loss"] += loss / dt_h
+        acc["dg"] += pdg_used
+        acc["dg_thr"] += dg_thr
+        acc["fuel"] += fuel
+        acc["imp"] += imp
+        acc["exp"] += exp
+        flow_acc += flow_s
+        t_mean += 0.5 * (t + t_next)
+        t, soc = t_next, soc_next
+
+    m = {k: v / n_sub for k, v in acc.items()}
+    m["fuel"] = acc["fuel"]  # litres over the slot, not a mean
+    slot_h = params.slot_s / 3600.0
+    price = np.asarray(inputs.price_rs_per_kwh, float)
+    sell = np.asarray(inputs.sell_price_rs_per_kwh, float)
+    import_cost = m["imp"] * slot_h * price
+    export_rev = m["exp"] * slot_h * sell
+    fuel_cost = m["fuel"] * ds.fuel_price_rs_per_l
+    hvac = m["fan"] + m["chiller"]
+    result = SlotResult(
+        zone_temperature_c=t,
+        zone_temperature_mean_c=t_mean / n_sub,
+        flow_kg_s=flow_acc / n_sub,
+        flow_clip_kg_s=flow_cmd - flow,
+        hvac_fan_kw=m["fan"],
+        hvac_chiller_kw=m["chiller"],
+        hvac_kw=hvac,
+        hvac_shed_kw=m["hvac_shed"],
+        non_hvac_kw=m["nh"],
+        non_hvac_shed_kw=m["nh_shed"],
+        unserved_kw=m["hvac_shed"] + m["nh_shed"],
+        pv_available_kw=m["pv"],
+        pv_used_kw=m["pv_used"],
+        pv_curtailed_kw=m["curt"],
+        battery_command_kw=bat_cmd.copy(),
+        battery_kw=m["bat"],
+        battery_charge_kw=m["ch"],
+        battery_discharge_kw=m["dis"],
+        battery_limit_clip_kw=bat_cmd - m["bat_feas"],
+        battery_balance_kw=m["bat"] - m["bat_feas"],
+        battery_loss_kw=m["loss"],
+        soc=soc,
+        dg_command_kw=dg_cmd.copy(),
+        dg_setpoint_kw=dg_sp,
+        dg_kw=m["dg"],
+        dg_throttled_kw=m["dg_thr"],
+        dg_state_kw=pdg,
+        dg_fuel_l=m["fuel"],
+        grid_import_kw=m["imp"],
+        grid_export_kw=m["exp"],
+        grid_available=grid_ok.copy(),
+        price_rs_per_kwh=price.copy(),
+        sell_price_rs_per_kwh=sell.copy(),
+        import_cost_rs=import_cost,
+        export_revenue_rs=export_rev,
+        fuel_cost_rs=fuel_cost,
+        cost_rs=import_cost - export_rev + fuel_cost,
+    )
+    return PlantState(t, soc, pdg), result

@@ -1,0 +1,173 @@
+"""The closed loop in one process: observe, forecast, decide, step, record.
+
+:class:`Simulator` holds one building's plant over a run of consecutive dates; ``cotwin simulate``,
+``cotwin compare``, the live twin process and the tests all drive the plant through it, so the same
+seed and controller give the same trajectory whichever of them runs it.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from .forecast import Forecast, Forecaster
+from .interface import Observation, Setpoints
+from .plant import Command, PlantState, SlotResult, step_slot
+from .scenario import Scenario
+from .trajectory import Trajectory, TrajectoryRecorder
+from .world import World
+
+__all__ = ["Simulator", "simulate", "run_dates"]
+
+
+def run_dates(scenario: Scenario, days: int | None = None, dates: Sequence[dt.date] | None = None,
+              split: str = "test") -> list[dt.date]:
+    """The dates of a run: ``dates`` if given, else the first ``days`` of the scenario's test (or train) days."""
+    if dates is not None:
+        return list(dates)
+    pool = list(scenario.test_days if split == "test" else scenario.train_days)
+    if days is None:
+        return pool
+    if days < 1:
+        raise ValueError(f"days must be >= 1, got {days}")
+    if days > len(pool):
+        raise ValueError(f"scenario {scenario.name!r} has {len(pool)} {split} days, asked for {days}")
+    return pool[:days]
+
+
+class Simulator:
+    """One building over consecutive slots of ``dates`` (each date runs all its slots)."""
+
+    def __init__(self, scenario: Scenario, dates: Sequence[dt.date], *, world: World | None = None,
+                 forecaster: Forecaster | None = None, initial: PlantState | None = None, meta: dict | None = None):
+        if not dates:
+            raise ValueError("a run needs at least one date")
+        self.scenario = scenario
+        self.params = scenario.params
+        self.dates = list(dates)
+        self.world = world or World(scenario)
+        self.world.prefetch(self.dates)
+        self.forecaster = forecaster or Forecaster(self.world)
+        ini = scenario.initial
+        self.state = initial.copy() if initial is not None else PlantState(
+            np.asarray(ini.zone_temperature_c, float)[None, :], np.array([ini.soc]), np.array([ini.dg_power_kw]))
+        self.index = 0
+        self.last: SlotResult | None = None
+        self.recorder = TrajectoryRecorder(scenario.zone_names, dict(
+            scenario=scenario.name, scenario_source=scenario.source, slot_s=self.params.slot_s,
+            battery_capacity_kwh=self.params.battery.capacity_kwh, pv_peak_kw=self.params.pv.peak_kw,
+            dates=[d.isoformat() for d in self.dates], **(meta or {})))
+
+    @property
+    def slots_per_day(self) -> int:
+        return self.params.slots_per_day
+
+    @property
+    def total_slots(self) -> int:
+        return len(self.dates) * self.slots_per_day
+
+    @property
+    def done(self) -> bool:
+        return self.index >= self.total_slots
+
+    @property
+    def date(self) -> dt.date:
+        return self.dates[self.index // self.slots_per_day]
+
+    @property
+    def slot(self) -> int:
+        return self.index % self.slots_per_day
+
+    def observe(self) -> Observation:
+        """The exact observation of the current slot (sensor noise is the live twin's business)."""
+        day = self.world.day(self.date)
+        k = self.slot
+        s = self.params.substeps
+        last = self.last
+        flow = None if last is None else last.flow_kg_s[0].copy()
+
+        def prev(name):
+            return 0.0 if last is None else float(getattr(last, name)[0])
+
+        return Observation(
+            date=self.date, slot=k, slot_s=self.params.slot_s,
+            zone_temperature_c=self.state.zone_temperature_c[0].copy(),
+            outdoor_temperature_c=float(day.outdoor_c[k * s]),
+            soc=float(self.state.soc[0]), dg_power_kw=float(self.state.dg_power_kw[0]),
+            price_rs_per_kwh=float(day.price_rs_per_kwh[k]), sell_price_rs_per_kwh=float(day.sell_price_rs_per_kwh[k]),
+            grid_available=bool(day.grid_available[k]), comfort_lower_c=float(day.comfort_lower_c[k]),
+            comfort_upper_c=float(day.comfort_upper_c[k]), occupied=bool(day.occupied[k]),
+            pv_kw=prev("pv_available_kw"), hvac_kw=prev("hvac_kw"), non_hvac_kw=prev("non_hvac_kw"),
+            battery_kw=prev("battery_kw"), grid_import_kw=prev("grid_import_kw"),
+            grid_export_kw=prev("grid_export_kw"), flow_kg_s=flow,
+        )
+
+    def forecast(self, horizon: int) -> Forecast:
+        return self.forecaster.forecast(self.date, self.slot, horizon)
+
+    def step(self, setpoints: Setpoints, extra: dict | None = None) -> SlotResult:
+        """Apply ``setpoints`` for the current slot, record the row, and move on."""
+        if self.done:
+            raise RuntimeError("the run is over: no slot left to step")
+        date, k = self.date, self.slot
+        cmd = Command(np.asarray(setpoints.flow_kg_s, float)[None, :], np.array([setpoints.battery_kw]),
+                      np.array([setpoints.dg_kw]))
+        inputs = self.world.slot_inputs([date], [k])
+        start = self.state
+        self.state, res = step_slot(self.params, start, cmd, inputs)
+        self.last = res
+        day = self.world.day(date)
+        row = {
+            "date": date.isoformat(), "slot": k, "index": self.index,
+            "time_h": self.index * self.params.slot_s / 3600.0,
+            "outdoor_c": float(inputs.outdoor_c[0].mean()),
+            "ghi_w_m2": float(day.ghi_w_m2[k * self.params.substeps:(k + 1) * self.params.substeps].mean()),
+            "comfort_lower_c": float(day.comfort_lower_c[k]), "comfort_upper_c": float(day.comfort_upper_c[k]),
+            "occupied": bool(day.occupied[k]),
+            "zone_temperature_start_c": start.zone_temperature_c[0],
+            "soc_start": float(start.soc[0]),
+            "flow_command_kg_s": cmd.flow_kg_s[0],
+            "gains_kw": inputs.gains_kw[0].mean(axis=0),
+        }
+        for name, val in res.as_dict().items():
+            row[name] = val[0]
+        for name, val in (extra or {}).items():
+            row[name] = val
+        self.recorder.append(row)
+        self.index += 1
+        return res
+
+    def trajectory(self) -> Trajectory:
+        return self.recorder.build()
+
+
+def simulate(scenario: Scenario, controller, *, dates: Sequence[dt.date] | None = None, days: int | None = None,
+             seed: int = 0, horizon: int | None = None, progress: Callable[[int, int], None] | None = None,
+             forecast_error: str | None = None) -> Trajectory:
+    """Run ``controller`` in the closed loop on the scenario's test days (or ``dates``).
+
+    The controller is ``reset(scenario, seed)`` first, then asked ``act(observation, forecast)`` each slot.
+    Its ``diagnostics`` (a dict of scalars, if it has one) are recorded as ``ctrl_<key>`` columns.
+    """
+    run = run_dates(scenario, days, dates)
+    world = World(scenario)
+    sim = Simulator(scenario, run, world=world, forecaster=Forecaster(world, error=forecast_error, seed=None),
+                    meta=dict(controller=getattr(controller, "name", type(controller).__name__), seed=seed))
+    controller.reset(scenario, seed)
+    h = horizon or getattr(controller, "horizon", None) or sim.slots_per_day
+    while not sim.done:
+        obs = sim.observe()
+        fc = sim.forecast(h)
+        t0 = time.perf_counter()
+        sp = controller.act(obs, fc)
+        act_ms = (time.perf_counter() - t0) * 1e3
+        diag = {f"ctrl_{k}": v for k, v in (getattr(controller, "diagnostics", None) or {}).items()
+                if np.ndim(v) == 0}
+        diag["ctrl_act_ms"] = act_ms
+        sim.step(sp, diag)
+        if progress is not None:
+            progress(sim.index, sim.total_slots)
+    return sim.trajectory()

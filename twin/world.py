@@ -1,0 +1,202 @@
+"""The plant's world for a scenario: weather, gains, PV, loads, prices, outages and comfort bands, day by day.
+
+A :class:`World` turns a scenario into the exogenous inputs of each date at the plant's sub-step
+resolution (:class:`DayExogenous`), cached, and cuts them into slots for the plant and into horizons for
+the forecasts. Nothing in it depends on the controller.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from dataclasses import dataclass
+
+import numpy as np
+
+from .occupancy import internal_loads
+from .plant import SlotInputs
+from .prices import price_profile_rs_per_kwh
+from .scenario import Scenario
+from .solar import plane_of_array_irradiance_w_m2, pv_power_kw
+from .weather import kolkata_weather, paper_day_weather
+
+__all__ = ["DayExogenous", "World", "solar_gains_kw"]
+
+
+@dataclass(frozen=True)
+class DayExogenous:
+    """One date's exogenous inputs. Sub-step arrays have N = 86400 / substep_s rows; slot arrays 48."""
+
+    date: dt.date
+    outdoor_c: np.ndarray              # (N,) [C]
+    ghi_w_m2: np.ndarray               # (N,) [W/m2]
+    solar_gains_kw: np.ndarray         # (N, n) [kW]
+    internal_gains_kw: np.ndarray      # (N, n) realised [kW]
+    internal_gains_nominal_kw: np.ndarray  # (N, n) the schedule a controller may know [kW]
+    non_hvac_kw: np.ndarray            # (N,) realised [kW]
+    non_hvac_nominal_kw: np.ndarray    # (N,) [kW]
+    pv_available_kw: np.ndarray        # (N,) [kW]
+    occupancy: np.ndarray              # (N,) nominal occupied share [-]
+    price_rs_per_kwh: np.ndarray       # (slots,) [Rs/kWh]
+    sell_price_rs_per_kwh: np.ndarray  # (slots,) [Rs/kWh]
+    grid_available: np.ndarray         # (slots,) bool
+    occupied: np.ndarray               # (slots,) bool: the occupied comfort band applies
+    comfort_lower_c: np.ndarray        # (slots,) [C]
+    comfort_upper_c: np.ndarray        # (slots,) [C]
+
+    @property
+    def gains_kw(self) -> np.ndarray:
+        return self.solar_gains_kw + self.internal_gains_kw
+
+
+def solar_gains_kw(weather, building) -> np.ndarray:
+    """Solar heat gains per zone over a day: transmitted through windows, and absorbed by opaque walls and
+    the roof (sol-air: alpha U / h_o of the incident irradiance reaches the zone). [kW], (N, n)"""
+    n = building.n_zones
+    gains = np.zeros((len(weather.ghi_w_m2), n))
+    per_azimuth: dict[float, np.ndarray] = {}
+    gross = np.array([w[1] for w in building.exterior_walls], float)
+    for k, (zone, _area, azimuth) in enumerate(building.exterior_walls):
+        poa = per_azimuth.get(azimuth)
+        if poa is None:
+            poa = per_azimuth[azimuth] = plane_of_array_irradiance_w_m2(weather, 90.0, float(azimuth))
+        window = building.window_area_m2[k]
+        opaque = gross[k] - window
+        w_per_w_m2 = (window * building.window_shgc
+                      + opaque * building.wall_solar_absorptance * building.u_exterior_w_m2k
+                      / building.h_outside_w_m2k)
+        gains[:, int(zone)] += w_per_w_m2 * poa
+    roof = (building.floor_area_m2 * building.roof_solar_absorptance * building.roof_u_w_m2k
+            / building.h_outside_w_m2k)
+    gains += roof[None, :] * np.asarray(weather.ghi_w_m2)[:, None]
+    return gains / 1000.0
+
+
+class World:
+    """Exogenous inputs of a scenario, date by date (cached)."""
+
+    def __init__(self, scenario: Scenario):
+        self.scenario = scenario
+        self.params = scenario.params
+        self._cache: dict[dt.date, DayExogenous] = {}
+        self._outages: dict[dt.date, list[tuple[float, float]]] = {}
+        for o in scenario.outages:
+            self._outages.setdefault(o.date, []).append((o.start_h, o.end_h))
+
+    @property
+    def slots_per_day(self) -> int:
+        return self.params.slots_per_day
+
+    @property
+    def substeps(self) -> int:
+        return self.params.substeps
+
+    def day(self, date: dt.date) -> DayExogenous:
+        """The exogenous inputs of ``date`` (computed once)."""
+        got = self._cache.get(date)
+        if got is None:
+            got = self._cache[date] = self._build(date)
+        return got
+
+    def prefetch(self, dates) -> None:
+        """Compute the inputs of many dates at once (one weather call)."""
+        missing = sorted({d for d in dates if d not in self._cache})
+        if missing:
+            for d, w in zip(missing, self._weather(missing), strict=True):
+                self._cache[d] = self._build(d, w)
+
+    def _weather(self, dates):
+        sc = self.scenario
+        if sc.weather.source == "paper-day":
+            return paper_day_weather(dates, site=sc.site, step_s=self.params.substep_s, seed=sc.weather.seed)
+        return kolkata_weather(dates, seed=sc.weather.seed, site=sc.site, step_s=self.params.substep_s)
+
+    def _build(self, date: dt.date, weather=None) -> DayExogenous:
+        sc, p = self.scenario, self.params
+        if weather is None:
+            weather = self._weather([date])[0]
+        bld = p.building
+        n_sub = 86400 // p.substep_s
+        hours = (np.arange(n_sub) + 0.5) * p.substep_s / 3600.0
+        outdoor = np.asarray(weather.outdoor_temperature_c, float)
+        ghi = np.asarray(weather.ghi_w_m2, float)
+        sol = solar_gains_kw(weather, bld)
+        poa = plane_of_array_irradiance_w_m2(weather, p.pv.tilt_deg, p.pv.azimuth_deg)
+        derate = p.pv.temperature_coefficient_per_k != 0
+        pv = pv_power_kw(poa, area_m2=p.pv.area_m2, panel_yield=p.pv.panel_yield,
+                         performance_ratio=p.pv.performance_ratio,
+                         temperature_c=outdoor if derate else None,
+                         temperature_coefficient_per_k=p.pv.temperature_coefficient_per_k, noct_c=p.pv.noct_c)
+        gains, occ, nh = internal_loads(date, hours, bld.floor_area_m2, sc.loads, p.base_load_kw, realised=True)
+        gains_nom, _, nh_nom = internal_loads(date, hours, bld.floor_area_m2, sc.loads, p.base_load_kw,
+                                              realised=False)
+        price = price_profile_rs_per_kwh(sc.price.source, [date], slot_s=p.slot_s, seed=sc.price.seed,
+                                         flat_rs_per_kwh=sc.price.flat_rs_per_kwh)[0]
+        slots = p.slots_per_day
+        slot_h = p.slot_s / 3600.0
+        start = np.arange(slots) * slot_h
+        grid_ok = np.ones(slots, bool)
+        for a, b in self._outages.get(date, []):
+            grid_ok &= ~((start < b) & (start + slot_h > a))
+        occ_slot = occ.reshape(slots, -1).mean(axis=1)
+        occupied = occ_slot >= 0.5
+        lo = np.where(occupied, sc.comfort.occupied_c[0], sc.comfort.unoccupied_c[0])
+        hi = np.where(occupied, sc.comfort.occupied_c[1], sc.comfort.unoccupied_c[1])
+        return DayExogenous(
+            date=date, outdoor_c=outdoor, ghi_w_m2=ghi, solar_gains_kw=sol, internal_gains_kw=gains,
+            internal_gains_nominal_kw=gains_nom, non_hvac_kw=nh, non_hvac_nominal_kw=nh_nom,
+            pv_available_kw=pv, occupancy=occ, price_rs_per_kwh=price,
+            sell_price_rs_per_kwh=price * p.grid.sell_price_ratio, grid_available=grid_ok,
+            occupied=occupied, comfort_lower_c=lo.astype(float), comfort_upper_c=hi.astype(float),
+        )
+
+    # ---- cutting into slots ----
+    def slot_inputs(self, dates, slots) -> SlotInputs:
+        """Plant inputs of one slot for a batch of buildings, building b on ``dates[b]`` at ``slots[b]``."""
+        days = [self.day(d) for d in dates]
+        slots = np.broadcast_to(np.asarray(slots, int), (len(days),))
+        s = self.substeps
+        sl = [slice(k * s, (k + 1) * s) for k in slots]
+        return SlotInputs(
+            outdoor_c=np.stack([d.outdoor_c[q] for d, q in zip(days, sl, strict=True)]),
+            gains_kw=np.stack([d.solar_gains_kw[q] + d.internal_gains_kw[q] for d, q in zip(days, sl, strict=True)]),
+            non_hvac_kw=np.stack([d.non_hvac_kw[q] for d, q in zip(days, sl, strict=True)]),
+            pv_available_kw=np.stack([d.pv_available_kw[q] for d, q in zip(days, sl, strict=True)]),
+            price_rs_per_kwh=np.array([d.price_rs_per_kwh[k] for d, k in zip(days, slots, strict=True)]),
+            sell_price_rs_per_kwh=np.array([d.sell_price_rs_per_kwh[k] for d, k in zip(days, slots, strict=True)]),
+            grid_available=np.array([d.grid_available[k] for d, k in zip(days, slots, strict=True)]),
+        )
+
+    def horizon(self, date: dt.date, slot: int, horizon: int) -> dict[str, np.ndarray]:
+        """The true slot-mean series over ``horizon`` slots from (``date``, ``slot``), across midnight.
+
+        Keys: outdoor_c, ghi_w_m2, pv_kw, solar_gains_kw (H, n), internal_gains_kw (H, n) realised,
+        internal_gains_nominal_kw, non_hvac_kw, non_hvac_nominal_kw, price_rs_per_kwh,
+        sell_price_rs_per_kwh, grid_available, occupied, comfort_lower_c, comfort_upper_c.
+        """
+        spd, s = self.slots_per_day, self.substeps
+        parts: dict[str, list] = {}
+        k, d, left = slot, date, horizon
+        while left > 0:
+            day = self.day(d)
+            take = min(left, spd - k)
+            a, b = k * s, (k + take) * s
+
+            def sub_mean(x):
+                return x[a:b].reshape((take, s) + x.shape[1:]).mean(axis=1)
+
+            for key, val in (
+                ("outdoor_c", sub_mean(day.outdoor_c)), ("ghi_w_m2", sub_mean(day.ghi_w_m2)),
+                ("pv_kw", sub_mean(day.pv_available_kw)), ("solar_gains_kw", sub_mean(day.solar_gains_kw)),
+                ("internal_gains_kw", sub_mean(day.internal_gains_kw)),
+                ("internal_gains_nominal_kw", sub_mean(day.internal_gains_nominal_kw)),
+                ("non_hvac_kw", sub_mean(day.non_hvac_kw)), ("non_hvac_nominal_kw", sub_mean(day.non_hvac_nominal_kw)),
+                ("price_rs_per_kwh", day.price_rs_per_kwh[k:k + take]),
+                ("sell_price_rs_per_kwh", day.sell_price_rs_per_kwh[k:k + take]),
+                ("grid_available", day.grid_available[k:k + take]), ("occupied", day.occupied[k:k + take]),
+                ("comfort_lower_c", day.comfort_lower_c[k:k + take]),
+                ("comfort_upper_c", day.comfort_upper_c[k:k + take]),
+            ):
+                parts.setdefault(key, []).append(val)
+            left -= take
+            k, d = 0, d + dt.timedelta(days=1)
+        return {key: np.concatenate(v) for key, v in parts.items()}
