@@ -13,7 +13,7 @@ index    meaning                  mapping
 ======== ======================== ===========================================================
 
 ## Observation space
-``Box(-inf, inf, (n + 15,))``, float32, physical units (no hidden scaling):
+``Box(-1000, 1000, (n + 15,))``, float32, physical units (no hidden scaling):
 
 ======== =========================================== =========
 index    observation                                 unit
@@ -184,7 +184,7 @@ class MicrogridEnv(gym.Env):
                           randomize_initial, forecast_error)
         n = sc.n_zones
         self.action_space = spaces.Box(-1.0, 1.0, (2 + n,), np.float32)
-        self.observation_space = spaces.Box(-np.inf, np.inf, (self.core.obs_dim,), np.float32)
+        self.observation_space = spaces.Box(-1000.0, 1000.0, (self.core.obs_dim,), np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -218,7 +218,7 @@ class MicrogridVectorEnv(gym.vector.VectorEnv):
         self.num_envs = num_envs
         n = sc.n_zones
         self.single_action_space = spaces.Box(-1.0, 1.0, (2 + n,), np.float32)
-        self.single_observation_space = spaces.Box(-np.inf, np.inf, (self.core.obs_dim,), np.float32)
+        self.single_observation_space = spaces.Box(-1000.0, 1000.0, (self.core.obs_dim,), np.float32)
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)
         self._rng = np.random.default_rng()

@@ -1,0 +1,83 @@
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from twin.kpi import band_violation_k, compute_kpis, discomfort_kh, paper_rmse
+from twin.trajectory import Trajectory
+
+
+def hand_trajectory():
+    """Two zones, four 30-minute slots, numbers chosen to be checked by hand."""
+    zones = ["a", "b"]
+    n = 4
+    c = {
+        "zone_temperature_start_c.a": np.array([26.0, 25.0, 24.0, 24.0]),
+        "zone_temperature_c.a": np.array([25.0, 24.0, 24.0, 18.0]),
+        "zone_temperature_start_c.b": np.array([22.0, 22.0, 22.0, 22.0]),
+        "zone_temperature_c.b": np.array([22.0, 22.0, 22.0, 22.0]),
+        "comfort_lower_c": np.full(n, 19.0), "comfort_upper_c": np.full(n, 25.0),
+        "hvac_kw": np.array([2.0, 4.0, 0.0, 2.0]), "non_hvac_kw": np.full(n, 1.0),
+        "grid_import_kw": np.array([3.0, 0.0, 0.0, 5.0]), "grid_export_kw": np.array([0.0, 2.0, 0.0, 0.0]),
+        "pv_available_kw": np.array([0.0, 8.0, 2.0, 0.0]), "pv_used_kw": np.array([0.0, 7.0, 1.0, 0.0]),
+        "pv_curtailed_kw": np.array([0.0, 1.0, 1.0, 0.0]),
+        "battery_charge_kw": np.array([0.0, 0.0, 0.0, 0.0]), "battery_discharge_kw": np.array([0.0, 0.0, 0.0, 2.0]),
+        "battery_loss_kw": np.array([0.0, 0.0, 0.0, 0.1]),
+        "dg_kw": np.zeros(n), "dg_fuel_l": np.zeros(n), "unserved_kw": np.array([0.0, 0.0, 0.0, 0.5]),
+        "cost_rs": np.array([7.5, -0.9, 0.0, 12.5]), "import_cost_rs": np.array([7.5, 0.0, 0.0, 12.5]),
+        "export_revenue_rs": np.array([0.0, 0.9, 0.0, 0.0]), "fuel_cost_rs": np.zeros(n),
+    }
+    return Trajectory(c, {"zone_names": zones, "slot_s": 1800, "battery_capacity_kwh": 10.0})
+
+
+def test_kpis_hand_computed():
+    k = compute_kpis(hand_trajectory())
+    # zone a: slot 0 violation 1 at start, 0 at end -> 0.5 * 0.5 h; slot 3: 0 and 1 K -> 0.25
+    assert_allclose(k["tdis_kh.a"], 0.25 + 0.25)
+    assert_allclose(k["tdis_kh.b"], 0.0)
+    assert_allclose(k["tdis_kh"], 0.5)
+    assert_allclose(k["tdis_per_zone_kh"], 0.25)
+    assert_allclose(k["cost_rs"], 19.1)
+    assert_allclose(k["energy_kwh"], (8 + 4) * 0.5)
+    assert_allclose(k["hvac_energy_kwh"], 4.0)
+    assert_allclose(k["peak_import_kw"], 5.0)
+    assert_allclose(k["grid_import_kwh"], 4.0)
+    assert_allclose(k["grid_export_kwh"], 1.0)
+    assert_allclose(k["battery_throughput_kwh"], 1.0)
+    assert_allclose(k["battery_cycles"], 1.0 / 20.0)
+    # PV: 10 kWh... available 5 kWh, used 4 kWh, of which 1 kWh (2 kW in slot 1) exported
+    assert_allclose(k["pv_energy_kwh"], 5.0)
+    assert_allclose(k["pv_self_consumption"], (4.0 - 1.0) / 5.0)
+    assert_allclose(k["pv_curtailed_kwh"], 1.0)
+    assert_allclose(k["unserved_kwh"], 0.25)
+    assert_allclose(k["hvac_power_mean_kw"], 2.0)
+    assert_allclose(k["hvac_power_std_kw"], np.std([2.0, 4.0, 0.0, 2.0]))
+    avg = np.array([23.5, 23.0, 23.0, 20.0])
+    assert_allclose(k["temperature_mean_c"], avg.mean())
+    assert_allclose(k["temperature_std_c"], avg.std())
+
+
+def test_paper_rmse_definition():
+    # 12 slots = two chunks; zone temperatures at slot ends
+    t = np.full((12, 7), 22.0)
+    t[0, 0] = 26.0  # 1 K above 25 in one zone -> v = 1/7 in slot 0
+    t[7, :] = 17.0  # 2 K below 19 in all zones -> v = 2 in slot 7
+    mean, std, chunks, per_zone = paper_rmse(t)
+    c0 = np.sqrt((1 / 7) ** 2 / 6)
+    c1 = np.sqrt(4.0 / 6)
+    assert_allclose(chunks, [c0, c1])
+    assert_allclose(mean, (c0 + c1) / 2)
+    assert_allclose(std, np.std([c0, c1]))
+    assert_allclose(per_zone[0, 0], np.sqrt(1 / 6))
+    assert per_zone.shape == (2, 7)
+
+
+def test_paper_rmse_reproduces_a_constant_violation():
+    # a day at 30.41 C everywhere (the unadjusted DRL of the paper) has RMSE 5.41
+    mean, _, _, _ = paper_rmse(np.full((48, 7), 30.41))
+    assert mean == pytest.approx(5.41)
+
+
+def test_band_violation_and_discomfort_shapes():
+    assert_allclose(band_violation_k(np.array([18.0, 20.0, 27.0]), 19.0, 25.0), [1.0, 0.0, 2.0])
+    d = discomfort_kh(np.full((3, 2), 26.0), np.full((3, 2), 26.0), np.full(3, 19.0), np.full(3, 25.0), 0.5)
+    assert_allclose(d, [1.5, 1.5])

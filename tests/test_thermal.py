@@ -1,0 +1,128 @@
+import numpy as np
+import pytest
+import scipy.linalg
+from numpy.testing import assert_allclose
+
+from twin.params import BuildingParams, HvacParams, ParameterError
+from twin.thermal import (
+    chiller_power_kw,
+    expm_phi1,
+    fan_power_kw,
+    mixed_air_temperature_c,
+    zone_step,
+    zone_system,
+    zone_transition,
+)
+
+
+def one_zone(cap_kj_k=3600.0, ua_w_k=100.0):
+    # one zone, one wall of 10 m2 with U chosen so that UA = ua_w_k, no windows/roof/infiltration
+    b = BuildingParams(zone_names=("a",), zone_volume_m3=(30.0,), exterior_walls=((0, 10.0, 180.0),),
+                       interior_walls=(), u_exterior_w_m2k=ua_w_k / 10.0, window_to_wall_ratio=0.0,
+                       roof_u_w_m2k=0.0, infiltration_ach=0.0, extra_capacitance_kj_k=(cap_kj_k,))
+    h = HvacParams(min_flow_kg_s=(0.0,), max_flow_kg_s=(1.0,))
+    return b, h
+
+
+@pytest.mark.parametrize("scale", [1e-3, 1.0, 30.0])
+def test_expm_phi1_matches_scipy(scale):
+    rng = np.random.default_rng(0)
+    z = rng.normal(size=(4, 7, 7)) * scale / 7
+    e, phi = expm_phi1(z)
+    for k in range(4):
+        ref = scipy.linalg.expm(z[k])
+        assert_allclose(e[k], ref, rtol=1e-9, atol=1e-12 * max(1.0, np.abs(ref).max()))
+        assert_allclose(z[k] @ phi[k], ref - np.eye(7), rtol=1e-8, atol=1e-10)
+
+
+@pytest.mark.parametrize("dt_s", [1.0, 300.0, 1800.0, 86400.0 * 30])
+def test_expm_phi1_on_the_zone_network(params, dt_s):
+    rng = np.random.default_rng(1)
+    flow = rng.uniform(params.hvac.flow_lo, params.hvac.flow_hi, size=(3, 7))
+    a = zone_system(flow, params.building, params.hvac) * dt_s
+    e, phi = expm_phi1(a)
+    for k in range(3):
+        assert_allclose(e[k], scipy.linalg.expm(a[k]), atol=1e-12)
+        assert_allclose(phi[k], np.linalg.solve(a[k], e[k] - np.eye(7)), atol=1e-9)
+
+
+def test_zone_relaxes_to_outdoor_with_rc_time_constant():
+    b, h = one_zone(cap_kj_k=3600.0, ua_w_k=100.0)  # tau = 3600 kJ/K / 0.1 kW/K = 36000 s = 10 h
+    assert_allclose(b.time_constant_h, [10.0])
+    t = np.array([[30.0]])
+    out = 20.0
+    for _ in range(120):  # 10 h in 5-minute steps
+        t = zone_step(t, np.zeros((1, 1)), np.array([out]), np.zeros((1, 1)), b, h, 300.0)
+    # after one time constant the deviation is e^-1 of the initial one
+    assert_allclose(t[0, 0] - out, 10.0 * np.exp(-1.0), rtol=1e-10)
+
+
+def test_step_is_exact_for_any_step_length():
+    b, h = one_zone()
+    t0 = np.array([[28.0]])
+    flow = np.array([[0.5]])
+    one = zone_step(t0, flow, np.array([33.0]), np.array([[1.0]]), b, h, 1800.0)
+    six = t0
+    for _ in range(6):
+        six = zone_step(six, flow, np.array([33.0]), np.array([[1.0]]), b, h, 300.0)
+    assert_allclose(one, six, rtol=1e-12)
+    # steady state of the ODE: (ua T_out + cp m T_c + Q) / (ua + cp m)
+    ua, cpm = 0.1, 1.006 * 0.5
+    steady = (ua * 33.0 + cpm * 12.0 + 1.0) / (ua + cpm)
+    far = zone_step(t0, flow, np.array([33.0]), np.array([[1.0]]), b, h, 1e7)
+    assert_allclose(far[0, 0], steady, rtol=1e-12)
+
+
+def test_stable_for_stiff_air_only_capacitance(params):
+    # the paper's air-only capacitance (time constants of seconds) with maximum airflow: no blow-up
+    b = params.building
+    air = tuple(b.air_density_kg_m3 * v * b.air_cp_kj_kg_k for v in b.zone_volume_m3)
+    import dataclasses
+
+    stiff = dataclasses.replace(b, extra_capacitance_kj_k=air)
+    t = np.full((1, 7), 30.0)
+    flow = params.hvac.flow_hi[None, :]
+    for _ in range(10):
+        t = zone_step(t, flow, np.array([35.0]), np.zeros((1, 7)), stiff, params.hvac, 300.0)
+    assert np.all(np.isfinite(t))
+    assert np.all(t > 12.0) and np.all(t < 35.0)
+
+
+def test_system_matrix_structure(params):
+    b, h = params.building, params.hvac
+    a = zone_system(np.zeros((1, 7)), b, h)[0]
+    # rows of -C A sum to the exterior conductance (Laplacian plus diagonal)
+    assert_allclose((-(a * b.capacitance_kj_k[:, None])).sum(axis=1), b.ua_exterior_kw_k, rtol=1e-12)
+    phi, gamma = zone_transition(np.zeros((2, 7)), b, h, 300.0)
+    assert phi.shape == gamma.shape == (2, 7, 7)
+    assert np.all(np.linalg.eigvals(phi[0]).real < 1.0)
+
+
+def test_hvac_power_hand_computed(params):
+    h = params.hvac
+    t = np.array([[24.0, 26.0, 24, 24, 24, 24, 24]])
+    flow = np.array([[0.2, 0.2, 0, 0, 0, 0, 0]])
+    ts = mixed_air_temperature_c(t, flow, np.array([35.0]), h)
+    assert_allclose(ts, [25.0])  # flow-weighted return air, no outdoor air
+    assert_allclose(fan_power_kw(flow, h), [h.fan_coefficient_kw_s2_kg2 * 0.4**2])
+    assert_allclose(chiller_power_kw(t, flow, np.array([35.0]), h), [1.006 / h.chiller_cop * 0.4 * (25.0 - 12.0)])
+    import dataclasses
+
+    h2 = dataclasses.replace(h, outdoor_air_fraction=0.2)
+    assert_allclose(mixed_air_temperature_c(t, flow, np.array([35.0]), h2), [0.8 * 25.0 + 0.2 * 35.0])
+
+
+def test_building_parameter_validation(params):
+    import dataclasses
+
+    with pytest.raises(ParameterError, match=r"building.window_to_wall_ratio must be in \[0.0, 1.0\], got 1.5"):
+        dataclasses.replace(params.building, window_to_wall_ratio=1.5)
+    with pytest.raises(ParameterError, match="thermal_mass_class"):
+        dataclasses.replace(params.building, thermal_mass_class="granite")
+    with pytest.raises(ParameterError, match="hvac.min_flow_kg_s"):
+        HvacParams(min_flow_kg_s=(0.5,), max_flow_kg_s=(0.1,))
+
+
+def test_default_building_time_constants_are_hours(params):
+    tau = params.building.time_constant_h
+    assert np.all(tau > 5) and np.all(tau < 48)
