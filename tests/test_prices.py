@@ -46,8 +46,17 @@ def iex_year():
 
 @pytest.mark.parametrize(
     ("clock", "price"),
-    [("00:00", 7.07), ("05:30", 7.07), ("06:00", 7.60), ("12:00", 7.60), ("16:30", 7.60),
-     ("17:00", 8.36), ("22:30", 8.36), ("23:00", 7.07), ("23:30", 7.07)],
+    [
+        ("00:00", 7.07),
+        ("05:30", 7.07),
+        ("06:00", 7.60),
+        ("12:00", 7.60),
+        ("16:30", 7.60),
+        ("17:00", 8.36),
+        ("22:30", 8.36),
+        ("23:00", 7.07),
+        ("23:30", 7.07),
+    ],
 )
 def test_cesc_tod_2016_at_clock_times(clock, price):
     v = price_profile_rs_per_kwh("cesc-tod-2016", [DAY])
@@ -57,8 +66,15 @@ def test_cesc_tod_2016_at_clock_times(clock, price):
 
 @pytest.mark.parametrize(
     ("clock", "price"),
-    [("00:00", 7.60), ("08:30", 7.60), ("09:00", 6.08), ("16:30", 6.08), ("17:00", 9.12),
-     ("22:30", 9.12), ("23:00", 7.60)],
+    [
+        ("00:00", 7.60),
+        ("08:30", 7.60),
+        ("09:00", 6.08),
+        ("16:30", 6.08),
+        ("17:00", 9.12),
+        ("22:30", 9.12),
+        ("23:00", 7.60),
+    ],
 )
 def test_tod_2024_at_clock_times(clock, price):
     v = price_profile_rs_per_kwh("tod-2024", [DAY])
@@ -72,9 +88,9 @@ def test_slot_straddling_a_boundary_gets_the_time_weighted_mean():
     # Two-hour slots: 22:00-24:00 is half peak, half off-peak.
     v = price_profile_rs_per_kwh("cesc-tod-2016", [DAY], slot_s=7200)
     assert_allclose(v[0, 11], (8.36 + 7.07) / 2, rtol=1e-12)
-    # 7-minute slots (not aligned with anything): the day's time-weighted mean is kept.
-    fine = price_profile_rs_per_kwh("tod-2024", [DAY], slot_s=420)
-    assert fine.shape == (1, 86400 // 420)
+    # 8-minute slots (09:00 falls inside one): the day's time-weighted mean is kept.
+    fine = price_profile_rs_per_kwh("tod-2024", [DAY], slot_s=480)
+    assert fine.shape == (1, 86400 // 480)
     assert_allclose(fine.mean(), (7.60 * 10 + 6.08 * 8 + 9.12 * 6) / 24, rtol=1e-12)
 
 
@@ -128,9 +144,14 @@ def test_price_sources_constant():
 def test_monthly_mean_table():
     table = monthly_mean_iex_rs_per_kwh()
     assert sorted(table) == list(range(1, 13))
-    published = {4: (5.11, "published 2024-04"), 5: (5.28, "published 2024-05"),
-                 6: (5.37, "published 2023-06"), 10: (3.92, "published 2024-10"),
-                 11: (3.30, "published 2024-11"), 12: (3.89, "published 2024-12")}
+    published = {
+        4: (5.11, "published 2024-04"),
+        5: (5.28, "published 2024-05"),
+        6: (5.37, "published 2023-06"),
+        10: (3.92, "published 2024-10"),
+        11: (3.30, "published 2024-11"),
+        12: (3.89, "published 2024-12"),
+    }
     for month, (value, note) in published.items():
         assert_allclose(table[month][0], value, rtol=1e-12)
         assert table[month][1] == note
@@ -160,8 +181,9 @@ def _band_ratios(month, blocks):
     ratios = {}
     for name, (start, end, _) in iex_band_multipliers().items():
         in_band = (hour >= start) & (hour < end) if end > start else (hour >= start) | (hour < end)
-        ratios[name] = np.mean([blocks[month == m][:, in_band].mean() / blocks[month == m].mean()
-                                for m in range(1, 13)])
+        ratios[name] = np.mean(
+            [blocks[month == m][:, in_band].mean() / blocks[month == m].mean() for m in range(1, 13)]
+        )
     return ratios
 
 
@@ -177,7 +199,7 @@ def test_iex_bounds_and_monthly_means(iex_year):
 
 def test_iex_band_ratios(iex_year):
     ratios = _band_ratios(*iex_year)
-    print("\niex-synthetic band ratios:", {k: round(v, 3) for k, v in ratios.items()})
+    print("\niex-synthetic band ratios:", {k: round(float(v), 3) for k, v in ratios.items()})
     for name, (_, _, multiplier) in iex_band_multipliers().items():
         assert_allclose(ratios[name], multiplier, rtol=0, atol=0.1)
 
@@ -185,8 +207,11 @@ def test_iex_band_ratios(iex_year):
 def test_iex_share_at_cap_fixed_seed(iex_year):
     month, blocks = iex_year
     shares = {m: float(np.mean(blocks[month == m] >= 10.0)) for m in range(1, 13)}
-    print("\niex-synthetic share of blocks at the cap [%]:", {m: round(100 * s, 1) for m, s in shares.items()},
-          f"year {100 * np.mean(blocks >= 10.0):.1f}")
+    print(
+        "\niex-synthetic share of blocks at the cap [%]:",
+        {m: round(100 * s, 1) for m, s in shares.items()},
+        f"year {100 * np.mean(blocks >= 10.0):.1f}",
+    )
     for m, published in PUBLISHED_CAP_SHARE.items():
         assert_allclose(shares[m], published, rtol=0, atol=0.06)
 
@@ -199,9 +224,13 @@ def test_iex_share_at_cap_ensemble():
     shares = []
     for seed in range(20):
         blocks = iex_synthetic_blocks(dates, seed=seed)
-        shares.append([np.mean(blocks[month == 4] >= 10), np.mean(blocks[month == 5] >= 10), np.mean(blocks >= 10)])
+        shares.append(
+            [np.mean(blocks[month == 4] >= 10), np.mean(blocks[month == 5] >= 10), np.mean(blocks >= 10)]
+        )
     april, may, year = np.mean(shares, axis=0)
-    print(f"\nensemble share at cap: April {100 * april:.1f} %, May {100 * may:.1f} %, year {100 * year:.1f} %")
+    print(
+        f"\nensemble share at cap: April {100 * april:.1f} %, May {100 * may:.1f} %, year {100 * year:.1f} %"
+    )
     assert_allclose([april, may], [0.139, 0.203], rtol=0, atol=0.035)
     assert_allclose(year, 0.119, rtol=0, atol=0.02)
 
@@ -230,9 +259,19 @@ def test_iex_persistence_within_and_across_days():
     log_price = np.log(iex_synthetic_blocks(dates, seed=SEED)).ravel()
     assert np.corrcoef(log_price[:-1], log_price[1:])[0, 1] > 0.8
     # Across New Year, over seeds: 23:45 on 31 Dec and 00:00 on 1 Jan (both night band) move together.
-    pairs = np.array([
-        [iex_synthetic_blocks([datetime.date(2023, 12, 31)], seed=s)[0, -1],
-         iex_synthetic_blocks([datetime.date(2024, 1, 1)], seed=s)[0, 0]]
-        for s in range(40)
-    ])
+    pairs = np.array(
+        [
+            [
+                iex_synthetic_blocks([datetime.date(2023, 12, 31)], seed=s)[0, -1],
+                iex_synthetic_blocks([datetime.date(2024, 1, 1)], seed=s)[0, 0],
+            ]
+            for s in range(40)
+        ]
+    )
     assert np.corrcoef(np.log(pairs).T)[0, 1] > 0.7
+
+
+def test_unaligned_slot_is_time_weighted():
+    # 8-minute slot 67 is 08:56-09:04: 4 min at 7.60 then 4 min at 6.08.
+    v = price_profile_rs_per_kwh("tod-2024", [DAY], slot_s=480)
+    assert_allclose(v[0, 67], (7.60 + 6.08) / 2, rtol=1e-12)

@@ -74,9 +74,14 @@ def test_poa_bad_arguments(may_day, kwargs, match):
 
 def test_pv_power_hand_computed():
     # P = A y r R = 10 m2 x 0.2 x 1 kW/m2 x 0.75 = 1.5 kW.
-    assert_allclose(pv_power_kw(1000.0, area_m2=10.0, panel_yield=0.2, performance_ratio=0.75), 1.5, rtol=1e-12)
-    assert_allclose(pv_power_kw([0.0, 500.0], area_m2=10.0, panel_yield=0.2, performance_ratio=0.75),
-                    [0.0, 0.75], rtol=1e-12)
+    assert_allclose(
+        pv_power_kw(1000.0, area_m2=10.0, panel_yield=0.2, performance_ratio=0.75), 1.5, rtol=1e-12
+    )
+    assert_allclose(
+        pv_power_kw([0.0, 500.0], area_m2=10.0, panel_yield=0.2, performance_ratio=0.75),
+        [0.0, 0.75],
+        rtol=1e-12,
+    )
 
 
 def test_pv_power_temperature_derating_hand_computed():
@@ -85,8 +90,9 @@ def test_pv_power_temperature_derating_hand_computed():
     hot = pv_power_kw(1000.0, area_m2=10.0, panel_yield=0.2, performance_ratio=0.75, temperature_c=40.0)
     assert_allclose(hot, 1.5 * 0.815, rtol=1e-12)
     # poa_for_cell sets the irradiance that heats the cells: 800 W/m2 -> T_cell 65 C, factor 0.84.
-    other = pv_power_kw(1000.0, area_m2=10.0, panel_yield=0.2, performance_ratio=0.75, temperature_c=40.0,
-                        poa_for_cell=800.0)
+    other = pv_power_kw(
+        1000.0, area_m2=10.0, panel_yield=0.2, performance_ratio=0.75, temperature_c=40.0, poa_for_cell=800.0
+    )
     assert_allclose(other, 1.5 * 0.84, rtol=1e-12)
 
 

@@ -114,8 +114,16 @@ def test_bad_arguments():
 def test_ensemble_monthly_temperature_matches_normals(ensemble):
     mean = {key: np.mean([e[key] for e in ensemble], axis=0) for key in ("t_max", "t_min", "t_mid")}
     print("\nensemble monthly temperature error [K] (max, min, (max+min)/2):")
-    print(np.round(np.c_[mean["t_max"] - NORMALS["t_max_c"], mean["t_min"] - NORMALS["t_min_c"],
-                         mean["t_mid"] - NORMALS["t_mean_c"]], 3))
+    print(
+        np.round(
+            np.c_[
+                mean["t_max"] - NORMALS["t_max_c"],
+                mean["t_min"] - NORMALS["t_min_c"],
+                mean["t_mid"] - NORMALS["t_mean_c"],
+            ],
+            3,
+        )
+    )
     assert_allclose(mean["t_max"], NORMALS["t_max_c"], rtol=0, atol=0.5)
     assert_allclose(mean["t_min"], NORMALS["t_min_c"], rtol=0, atol=0.5)
     assert_allclose(mean["t_mid"], NORMALS["t_mean_c"], rtol=0, atol=0.5)
@@ -125,8 +133,10 @@ def test_ensemble_monthly_irradiation_matches_estimates(ensemble):
     ghi = np.mean([e["ghi"] for e in ensemble], axis=0)
     clearsky = np.mean([e["clearsky"] for e in ensemble], axis=0)
     print("\nensemble monthly GHI error [%]:", np.round(100 * (ghi / NORMALS["ghi_est_kwh_m2_day"] - 1), 2))
-    print("monthly clear-sky GHI error [%]:",
-          np.round(100 * (clearsky / NORMALS["ghi_clearsky_ineichen_kwh_m2_day"] - 1), 2))
+    print(
+        "monthly clear-sky GHI error [%]:",
+        np.round(100 * (clearsky / NORMALS["ghi_clearsky_ineichen_kwh_m2_day"] - 1), 2),
+    )
     assert_allclose(ghi, NORMALS["ghi_est_kwh_m2_day"], rtol=0.10)
     assert_allclose(clearsky, NORMALS["ghi_clearsky_ineichen_kwh_m2_day"], rtol=0.03)
 
@@ -138,8 +148,11 @@ def test_ensemble_clearsky_index_is_the_monthly_beta(ensemble):
 
 def test_fixed_seed_year_within_its_sampling_spread(year_days):
     stats = _monthly_stats(year_days)
-    t_err = np.c_[stats["t_max"] - NORMALS["t_max_c"], stats["t_min"] - NORMALS["t_min_c"],
-                  stats["t_mid"] - NORMALS["t_mean_c"]]
+    t_err = np.c_[
+        stats["t_max"] - NORMALS["t_max_c"],
+        stats["t_min"] - NORMALS["t_min_c"],
+        stats["t_mid"] - NORMALS["t_mean_c"],
+    ]
     ghi_err = stats["ghi"] / NORMALS["ghi_est_kwh_m2_day"] - 1
     cs_err = stats["clearsky"] / NORMALS["ghi_clearsky_ineichen_kwh_m2_day"] - 1
     print(f"\nseed {FIXED_SEED}, {YEAR}: monthly temperature errors [K]\n{np.round(t_err, 2)}")
@@ -171,7 +184,9 @@ def test_temperature_is_continuous_across_midnight(year_days):
     across_midnight = np.abs(temperature[1:, 0] - temperature[:-1, -1]).max()
     assert within_day < 0.3
     assert across_midnight < 0.3
-    last, first = kolkata_weather([datetime.date(YEAR - 1, 12, 31), datetime.date(YEAR, 1, 1)], seed=FIXED_SEED)
+    last, first = kolkata_weather(
+        [datetime.date(YEAR - 1, 12, 31), datetime.date(YEAR, 1, 1)], seed=FIXED_SEED
+    )
     assert abs(first.outdoor_temperature_c[0] - last.outdoor_temperature_c[-1]) < 0.3
 
 
@@ -202,8 +217,10 @@ def test_normal_temperature_has_no_jump_and_keeps_monthly_means():
 def test_anomaly_persists_across_new_year():
     dates = [datetime.date(2023, 12, 30), datetime.date(2023, 12, 31), datetime.date(2024, 1, 1)]
     daily_mean = np.array(
-        [[d.outdoor_temperature_c.mean() for d in kolkata_weather(dates, seed=s, step_s=3600)]
-         for s in range(60)]
+        [
+            [d.outdoor_temperature_c.mean() for d in kolkata_weather(dates, seed=s, step_s=3600)]
+            for s in range(60)
+        ]
     )
     anomaly = daily_mean - daily_mean.mean(axis=0)
     across_new_year = np.corrcoef(anomaly[:, 1], anomaly[:, 2])[0, 1]
@@ -220,8 +237,16 @@ def test_anomaly_persists_across_new_year():
 def _assert_same_weather(a: WeatherDay, b: WeatherDay):
     assert a.date == b.date and a.step_s == b.step_s and a.source == b.source
     assert a.clearsky_index == b.clearsky_index
-    for name in ("outdoor_temperature_c", "ghi_w_m2", "dni_w_m2", "dhi_w_m2", "dni_extra_w_m2",
-                 "solar_zenith_deg", "solar_azimuth_deg", "clearsky_ghi_w_m2"):
+    for name in (
+        "outdoor_temperature_c",
+        "ghi_w_m2",
+        "dni_w_m2",
+        "dhi_w_m2",
+        "dni_extra_w_m2",
+        "solar_zenith_deg",
+        "solar_azimuth_deg",
+        "clearsky_ghi_w_m2",
+    ):
         assert_array_equal(getattr(a, name), getattr(b, name))
 
 
@@ -274,8 +299,9 @@ def test_values_are_at_interval_midpoints():
     day = kolkata_weather([date], seed=0, step_s=300)[0]
     # Interval 120 is [10:00, 10:05) IST, evaluated at 10:02:30.
     midpoint = pd.DatetimeIndex([pd.Timestamp("2024-05-21 10:02:30")]).tz_localize("Asia/Kolkata")
-    position = pvlib.location.Location(site.latitude_deg, site.longitude_deg, altitude=site.altitude_m) \
-        .get_solarposition(midpoint)
+    position = pvlib.location.Location(
+        site.latitude_deg, site.longitude_deg, altitude=site.altitude_m
+    ).get_solarposition(midpoint)
     assert_allclose(day.solar_zenith_deg[120], position["apparent_zenith"].iloc[0], rtol=0, atol=1e-6)
     assert_allclose(day.solar_azimuth_deg[120], position["azimuth"].iloc[0], rtol=0, atol=1e-6)
     # Solar noon falls in the interval with the smallest zenith.
@@ -312,7 +338,8 @@ def test_any_year_works(year):
 def test_step_sizes_give_consistent_daily_totals():
     date = datetime.date(2024, 4, 10)
     totals = [
-        kolkata_weather([date], seed=4, step_s=s)[0].clearsky_ghi_w_m2.sum() * s / 3.6e6 for s in (240, 300, 1800)
+        kolkata_weather([date], seed=4, step_s=s)[0].clearsky_ghi_w_m2.sum() * s / 3.6e6
+        for s in (240, 300, 1800)
     ]
     assert_allclose(totals, totals[0], rtol=0.01)
 
