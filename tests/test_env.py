@@ -64,7 +64,7 @@ def test_vector_env_matches_single_envs_and_resets_together(summer):
     obs, info = venv.reset(seed=1)
     assert obs.shape == (3, venv.single_observation_space.shape[0])
     total = 0
-    for k in range(48):
+    for _ in range(48):
         obs, r, term, trunc, infos = venv.step(np.zeros((3, 9)))
         total += 1
         assert r.shape == (3,) and not term.any()

@@ -142,3 +142,19 @@ def test_batch_rows_are_independent(params):
         n1, r1 = step_slot(params, s1, c1, make_inputs(params))
         assert_allclose(n1.zone_temperature_c[0], nxt.zone_temperature_c[i], rtol=1e-12)
         assert_allclose(r1.cost_rs[0], r.cost_rs[i], rtol=1e-12)
+
+
+@given(flows=st.lists(st.floats(0, 1), min_size=7, max_size=7), bat=st.floats(-20, 20), dg=st.floats(0, 30),
+       soc=st.floats(0.05, 0.95), t0=st.floats(15, 35), pv=st.floats(0, 30), nh=st.floats(0, 50),
+       grid=st.booleans(), dg0=st.floats(0, 25))
+def test_fast_path_equals_the_general_path(params, flows, bat, dg, soc, t0, pv, nh, grid, dg0):
+    state = PlantState(np.full((1, 7), t0), np.array([soc]), np.array([dg0]))
+    cmd = Command(np.array([flows]), np.array([bat]), np.array([dg]))
+    inp = make_inputs(params, pv=pv, non_hvac=nh, grid=grid)
+    n1, r1 = step_slot(params, state, cmd, inp)
+    n2, r2 = step_slot(params, state, cmd, inp, force_general=True)
+    for name, v in r1.as_dict().items():
+        assert_allclose(np.asarray(v, float), np.asarray(getattr(r2, name), float), rtol=1e-9, atol=1e-9,
+                        err_msg=name)
+    assert_allclose(n1.zone_temperature_c, n2.zone_temperature_c, rtol=1e-12)
+    assert_allclose(n1.dg_power_kw, n2.dg_power_kw, atol=1e-9)

@@ -59,6 +59,6 @@ def battery_step(soc, power_kw, battery: BatteryParams, dt_s: float):
     dis = np.maximum(-p, 0.0)
     e_next = e * decay + battery.charge_efficiency * ch * dt_h - dis / battery.discharge_efficiency * dt_h
     # Round-off only: the power was clipped to the feasible range before the call.
-    e_next = np.clip(e_next, battery.soc_min * cap, battery.soc_max * cap)
+    e_next = np.minimum(np.maximum(e_next, battery.soc_min * cap), battery.soc_max * cap)
     loss = (e - e_next) + (ch - dis) * dt_h
     return e_next / cap, loss

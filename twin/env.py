@@ -121,7 +121,9 @@ class _Core:
     def reset(self, rng: np.random.Generator, dates=None) -> None:
         ini = self.scenario.initial
         nz = self.p.n_zones
-        self.dates = list(dates) if dates is not None else [self.days[int(i)] for i in rng.integers(len(self.days), size=self.n)]
+        if dates is None:
+            dates = [self.days[int(i)] for i in rng.integers(len(self.days), size=self.n)]
+        self.dates = list(dates)
         t0 = np.tile(np.asarray(ini.zone_temperature_c, float), (self.n, 1))
         soc0 = np.full(self.n, ini.soc)
         if self.randomize:
@@ -145,7 +147,8 @@ class _Core:
             occ_today = np.nonzero(day.occupied[k:])[0]
             out[b, :nz] = self.state.zone_temperature_c[b]
             out[b, nz:] = (
-                day.outdoor_c[k * self.p.substeps], self.state.soc[b], self.state.dg_power_kw[b] / self.p.diesel.rated_kw,
+                day.outdoor_c[k * self.p.substeps], self.state.soc[b],
+                self.state.dg_power_kw[b] / self.p.diesel.rated_kw,
                 day.price_rs_per_kwh[k], fc.price_rs_per_kwh.mean(), np.sin(2 * np.pi * hour / 24),
                 np.cos(2 * np.pi * hour / 24), day.comfort_lower_c[k], day.comfort_upper_c[k],
                 float(day.grid_available[k]), fc.pv_kw[0], fc.non_hvac_kw[0], fc.outdoor_c[6],

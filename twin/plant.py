@@ -15,6 +15,7 @@ is absorbed silently: every departure from a command is an output.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -143,7 +144,8 @@ def validate_command(command: Command, batch: int, n_zones: int) -> None:
             )
 
 
-def step_slot(params: PlantParams, state: PlantState, command: Command, inputs: SlotInputs):
+def step_slot(params: PlantParams, state: PlantState, command: Command, inputs: SlotInputs,
+              *, force_general: bool = False):
     """Advance a batch of plants by one control slot.
 
     Parameters
@@ -156,54 +158,184 @@ def step_slot(params: PlantParams, state: PlantState, command: Command, inputs: 
         NaN or inf raise :class:`CommandError`.
     inputs : SlotInputs
         Exogenous inputs over the slot's sub-steps.
+    force_general : bool
+        Use the sub-step-by-sub-step path for every building (the fast path is exact where it applies:
+        for buildings whose bus balances within the grid limits at the commanded battery power, it
+        integrates the slot in closed form, vectorised over sub-steps; tests compare the two).
 
     Returns
     -------
     (PlantState, SlotResult)
     """
-    bld, hv, bt, ds, gr = params.building, params.hvac, params.battery, params.diesel, params.grid
+    bld, hv, ds, gr = params.building, params.hvac, params.diesel, params.grid
     nb, nz = state.zone_temperature_c.shape
     validate_command(command, nb, nz)
-    n_sub, dt = params.substeps, float(params.substep_s)
-    dt_h = dt / 3600.0
+    dt = float(params.substep_s)
 
     flow_cmd = np.asarray(command.flow_kg_s, float)
-    flow = np.clip(flow_cmd, hv.flow_lo, hv.flow_hi)
+    flow = np.minimum(np.maximum(flow_cmd, hv.flow_lo), hv.flow_hi)
     bat_cmd = np.asarray(command.battery_kw, float)
     dg_cmd = np.asarray(command.dg_kw, float)
     dg_sp = dg.setpoint_kw(dg_cmd, ds)
-    running = dg_sp > 0
     grid_ok = np.asarray(inputs.grid_available, bool)
     imp_lim = np.where(grid_ok, gr.import_limit_kw, 0.0)
     exp_lim = np.where(grid_ok, gr.export_limit_kw, 0.0)
-
     phi, gamma = zone_transition(flow, bld, hv, dt)
-    fan_full = fan_power_kw(flow, hv)
+    t0 = np.asarray(state.zone_temperature_c, float)
+    soc0 = np.asarray(state.soc, float)
+    pdg0 = np.asarray(state.dg_power_kw, float)
+    args = (params, t0, soc0, pdg0, flow, bat_cmd, dg_sp, inputs.outdoor_c, inputs.gains_kw, inputs.non_hvac_kw,
+            inputs.pv_available_kw, imp_lim, exp_lim, phi, gamma)
+    if force_general:
+        m = _general(*args)
+    else:
+        m, ok = _fast(*args)
+        if not ok.all():
+            rows = np.nonzero(~ok)[0]
+            sub = tuple(a if isinstance(a, PlantParams) else a[rows] for a in args)
+            g = _general(*sub)
+            for key, val in g.items():
+                m[key][rows] = val
 
-    t = np.array(state.zone_temperature_c, float)
-    soc = np.array(state.soc, float)
-    pdg = np.array(state.dg_power_kw, float)
+    slot_h = params.slot_s / 3600.0
+    price = np.asarray(inputs.price_rs_per_kwh, float)
+    sell = np.asarray(inputs.sell_price_rs_per_kwh, float)
+    import_cost = m["imp"] * slot_h * price
+    export_rev = m["exp"] * slot_h * sell
+    fuel_cost = m["fuel"] * ds.fuel_price_rs_per_l
+    result = SlotResult(
+        zone_temperature_c=m["t_end"],
+        zone_temperature_mean_c=m["t_mean"],
+        flow_kg_s=m["flow"],
+        flow_clip_kg_s=flow_cmd - flow,
+        hvac_fan_kw=m["fan"],
+        hvac_chiller_kw=m["chiller"],
+        hvac_kw=m["fan"] + m["chiller"],
+        hvac_shed_kw=m["hvac_shed"],
+        non_hvac_kw=m["nh"],
+        non_hvac_shed_kw=m["nh_shed"],
+        unserved_kw=m["hvac_shed"] + m["nh_shed"],
+        pv_available_kw=m["pv"],
+        pv_used_kw=m["pv"] - m["curt"],
+        pv_curtailed_kw=m["curt"],
+        battery_command_kw=bat_cmd.copy(),
+        battery_kw=m["bat"],
+        battery_charge_kw=m["ch"],
+        battery_discharge_kw=m["dis"],
+        battery_limit_clip_kw=bat_cmd - m["bat_feas"],
+        battery_balance_kw=m["bat"] - m["bat_feas"],
+        battery_loss_kw=m["loss"],
+        soc=m["soc"],
+        dg_command_kw=dg_cmd.copy(),
+        dg_setpoint_kw=dg_sp,
+        dg_kw=m["dg"],
+        dg_throttled_kw=m["dg_thr"],
+        dg_state_kw=m["pdg"],
+        dg_fuel_l=m["fuel"],
+        grid_import_kw=m["imp"],
+        grid_export_kw=m["exp"],
+        grid_available=grid_ok.copy(),
+        price_rs_per_kwh=price.copy(),
+        sell_price_rs_per_kwh=sell.copy(),
+        import_cost_rs=import_cost,
+        export_revenue_rs=export_rev,
+        fuel_cost_rs=fuel_cost,
+        cost_rs=import_cost - export_rev + fuel_cost,
+    )
+    return PlantState(m["t_end"], m["soc"], m["pdg"]), result
+
+
+def _fast(params, t0, soc0, pdg0, flow, bat_cmd, dg_sp, outdoor, gains, non_hvac, pv, imp_lim, exp_lim, phi, gamma):
+    """The slot in closed form, vectorised over sub-steps, assuming the bus balances on the grid at the
+    commanded battery power (clipped to its power limits) with SOC inside its bounds throughout.
+
+    Returns the slot means and a mask of the buildings for which that assumption holds; for the others
+    the caller uses :func:`_general`.
+    """
+    bld, hv, bt, ds = params.building, params.hvac, params.battery, params.diesel
+    n_sub, dt = params.substeps, float(params.substep_s)
+    dt_h = dt / 3600.0
+    nb = t0.shape[0]
+    # zones: T_{s+1} = Phi T_s + Gamma b_s
+    b = zone_input_k_s(outdoor, flow, gains, bld, hv)
+    gb = np.einsum("bij,bsj->bsi", gamma, b)
+    ts = np.empty((nb, n_sub + 1, t0.shape[1]))
+    ts[:, 0] = t0
+    for s in range(n_sub):
+        ts[:, s + 1] = np.einsum("bij,bj->bi", phi, ts[:, s]) + gb[:, s]
+    start = ts[:, :n_sub]
+    # HVAC from the temperatures at the start of each sub-step
+    total = flow.sum(axis=1)
+    safe = np.where(total > 0, total, 1.0)
+    ret = np.where(total[:, None] > 0, np.einsum("bj,bsj->bs", flow, start) / safe[:, None], start.mean(axis=2))
+    mix = (1.0 - hv.outdoor_air_fraction) * ret + hv.outdoor_air_fraction * outdoor
+    chil = hv.supply_cp_kj_kg_k / hv.chiller_cop * total[:, None] * np.maximum(mix - hv.coil_leaving_c, 0.0)
+    fan = hv.fan_coefficient_kw_s2_kg2 * total**2
+    # generator lag in closed form over the sub-steps
+    a = math.exp(-dt / ds.lag_s)
+    on = dg_sp > 0
+    ak = a ** np.arange(n_sub + 1)
+    dev = (pdg0 - dg_sp)[:, None] * ak[None, :]
+    dg_mean = np.where(on[:, None], dg_sp[:, None] + dev[:, :n_sub] * ds.lag_s / dt * (1.0 - a), 0.0)
+    pdg_end = np.where(on, dg_sp + dev[:, n_sub], 0.0)
+    # battery at its command within the power limits; stored energy by the geometric series
+    pb = np.minimum(np.maximum(bat_cmd, -bt.max_discharge_kw), bt.max_charge_kw)
+    q = np.where(pb >= 0, bt.charge_efficiency * pb, pb / bt.discharge_efficiency) * dt_h
+    d = bat.self_discharge_factor(bt, dt)
+    dk = d ** np.arange(n_sub + 1)
+    geo = (1.0 - dk) / (1.0 - d) if d < 1.0 else np.arange(n_sub + 1, dtype=float)
+    cap = bt.capacity_kwh
+    e = (soc0 * cap)[:, None] * dk[None, :] + q[:, None] * geo[None, :]
+    lo_e, hi_e = bt.soc_min * cap, bt.soc_max * cap
+    ok = np.all((e[:, 1:] >= lo_e) & (e[:, 1:] <= hi_e), axis=1)
+    # bus balance on the grid
+    r = fan[:, None] + chil + non_hvac + pb[:, None] - pv - dg_mean
+    ok &= np.all((r <= imp_lim[:, None]) & (-r <= exp_lim[:, None]), axis=1)
+    e_end = np.minimum(np.maximum(e[:, n_sub], lo_e), hi_e)
+    loss = ((e[:, :n_sub] - e[:, 1:]).sum(axis=1) + pb * n_sub * dt_h) / (n_sub * dt_h)
+    fuel = dg.fuel_l(dg_mean.sum(axis=1) / n_sub, on, ds, dt * n_sub)
+    zero = np.zeros(nb)
+    return {
+        "t_end": ts[:, n_sub].copy(), "t_mean": 0.5 * (ts[:, :n_sub] + ts[:, 1:]).mean(axis=1),
+        "flow": flow.copy(), "fan": fan, "chiller": chil.mean(axis=1), "hvac_shed": zero.copy(),
+        "nh": non_hvac.mean(axis=1), "nh_shed": zero.copy(), "pv": pv.mean(axis=1), "curt": zero.copy(),
+        "bat": pb.copy(), "bat_feas": pb.copy(), "ch": np.maximum(pb, 0.0), "dis": np.maximum(-pb, 0.0),
+        "loss": loss, "soc": e_end / cap, "dg": dg_mean.mean(axis=1), "dg_thr": zero.copy(), "pdg": pdg_end,
+        "fuel": fuel, "imp": np.maximum(r, 0.0).mean(axis=1), "exp": np.maximum(-r, 0.0).mean(axis=1),
+    }, ok
+
+
+def _general(params, t0, soc0, pdg0, flow, bat_cmd, dg_sp, outdoor, gains, non_hvac, pv_avail, imp_lim, exp_lim,
+             phi, gamma):
+    """The slot sub-step by sub-step, with the bus's full order of resort (see the module docstring)."""
+    bld, hv, bt, ds = params.building, params.hvac, params.battery, params.diesel
+    n_sub, dt = params.substeps, float(params.substep_s)
+    dt_h = dt / 3600.0
+    nb, nz = t0.shape
+    running = dg_sp > 0
+    fan_full = fan_power_kw(flow, hv)
+    t, soc, pdg = t0.copy(), soc0.copy(), pdg0.copy()
     zeros = np.zeros(nb)
     acc = {k: zeros.copy() for k in (
-        "fan", "chiller", "hvac_shed", "nh", "nh_shed", "pv", "pv_used", "curt", "bat", "ch", "dis",
+        "fan", "chiller", "hvac_shed", "nh", "nh_shed", "pv", "curt", "bat", "ch", "dis",
         "bat_feas", "loss", "dg", "dg_thr", "fuel", "imp", "exp")}
     flow_acc = np.zeros((nb, nz))
     t_mean = np.zeros((nb, nz))
 
     for s in range(n_sub):
-        tout = inputs.outdoor_c[:, s]
+        tout = outdoor[:, s]
         chil_full = chiller_power_kw(t, flow, tout, hv)
         hvac_dem = fan_full + chil_full
-        nh = inputs.non_hvac_kw[:, s]
-        pv = inputs.pv_available_kw[:, s]
+        nh = non_hvac[:, s]
+        pv = pv_avail[:, s]
         pdg_end, pdg_mean = dg.lag_step(pdg, dg_sp, ds, dt)
         lo, hi = bat.feasible_power_kw(soc, bt, dt)
-        pb_feas = np.clip(bat_cmd, lo, hi)
+        pb_feas = np.minimum(np.maximum(bat_cmd, lo), hi)
         pb = pb_feas.copy()
 
         r = hvac_dem + nh + pb - pv - pdg_mean
-        imp = np.clip(r, 0.0, imp_lim)
-        exp = np.clip(-r, 0.0, exp_lim)
+        imp = np.minimum(np.maximum(r, 0.0), imp_lim)
+        exp = np.minimum(np.maximum(-r, 0.0), exp_lim)
         deficit = np.maximum(r - imp_lim, 0.0)
         surplus = np.maximum(-r - exp_lim, 0.0)
         # deficit: the battery discharges more, then HVAC is shed, then other load
@@ -223,23 +355,23 @@ def step_slot(params: PlantParams, state: PlantState, command: Command, inputs: 
         pdg = np.where(dg_thr > 0, np.minimum(pdg_end, pdg_used), pdg_end)
 
         # HVAC actually served: airflow scaled by alpha so that alpha^2 F + alpha X = served power
-        alpha = np.ones(nb)
         shed = hvac_shed > 1e-12
         flow_s, phi_s, gamma_s = flow, phi, gamma
         fan_s, chil_s = fan_full, chil_full
         if shed.any():
+            alpha = np.ones(nb)
             served = hvac_dem - hvac_shed
             f_, x_ = fan_full[shed], chil_full[shed]
             disc = np.sqrt(x_**2 + 4.0 * f_ * served[shed])
             a = np.where(f_ > 1e-12, (disc - x_) / (2.0 * np.maximum(f_, 1e-12)),
                          served[shed] / np.maximum(x_, 1e-12))
-            alpha[shed] = np.clip(a, 0.0, 1.0)
+            alpha[shed] = np.minimum(np.maximum(a, 0.0), 1.0)
             flow_s = flow * alpha[:, None]
             phi_s, gamma_s = phi.copy(), gamma.copy()
             phi_s[shed], gamma_s[shed] = zone_transition(flow_s[shed], bld, hv, dt)
             fan_s, chil_s = fan_full * alpha**2, chil_full * alpha
 
-        b = zone_input_k_s(tout, flow_s, inputs.gains_kw[:, s, :], bld, hv)
+        b = zone_input_k_s(tout, flow_s, gains[:, s, :], bld, hv)
         t_next = np.einsum("bij,bj->bi", phi_s, t) + np.einsum("bij,bj->bi", gamma_s, b)
         soc_next, loss = bat.battery_step(soc, pb, bt, dt)
         fuel = dg.fuel_l(pdg_used, running, ds, dt)
@@ -250,7 +382,6 @@ def step_slot(params: PlantParams, state: PlantState, command: Command, inputs: 
         acc["nh"] += nh - nh_shed
         acc["nh_shed"] += nh_shed
         acc["pv"] += pv
-        acc["pv_used"] += pv - curt
         acc["curt"] += curt
         acc["bat"] += pb
         acc["bat_feas"] += pb_feas
@@ -268,50 +399,5 @@ def step_slot(params: PlantParams, state: PlantState, command: Command, inputs: 
 
     m = {k: v / n_sub for k, v in acc.items()}
     m["fuel"] = acc["fuel"]  # litres over the slot, not a mean
-    slot_h = params.slot_s / 3600.0
-    price = np.asarray(inputs.price_rs_per_kwh, float)
-    sell = np.asarray(inputs.sell_price_rs_per_kwh, float)
-    import_cost = m["imp"] * slot_h * price
-    export_rev = m["exp"] * slot_h * sell
-    fuel_cost = m["fuel"] * ds.fuel_price_rs_per_l
-    hvac = m["fan"] + m["chiller"]
-    result = SlotResult(
-        zone_temperature_c=t,
-        zone_temperature_mean_c=t_mean / n_sub,
-        flow_kg_s=flow_acc / n_sub,
-        flow_clip_kg_s=flow_cmd - flow,
-        hvac_fan_kw=m["fan"],
-        hvac_chiller_kw=m["chiller"],
-        hvac_kw=hvac,
-        hvac_shed_kw=m["hvac_shed"],
-        non_hvac_kw=m["nh"],
-        non_hvac_shed_kw=m["nh_shed"],
-        unserved_kw=m["hvac_shed"] + m["nh_shed"],
-        pv_available_kw=m["pv"],
-        pv_used_kw=m["pv_used"],
-        pv_curtailed_kw=m["curt"],
-        battery_command_kw=bat_cmd.copy(),
-        battery_kw=m["bat"],
-        battery_charge_kw=m["ch"],
-        battery_discharge_kw=m["dis"],
-        battery_limit_clip_kw=bat_cmd - m["bat_feas"],
-        battery_balance_kw=m["bat"] - m["bat_feas"],
-        battery_loss_kw=m["loss"],
-        soc=soc,
-        dg_command_kw=dg_cmd.copy(),
-        dg_setpoint_kw=dg_sp,
-        dg_kw=m["dg"],
-        dg_throttled_kw=m["dg_thr"],
-        dg_state_kw=pdg,
-        dg_fuel_l=m["fuel"],
-        grid_import_kw=m["imp"],
-        grid_export_kw=m["exp"],
-        grid_available=grid_ok.copy(),
-        price_rs_per_kwh=price.copy(),
-        sell_price_rs_per_kwh=sell.copy(),
-        import_cost_rs=import_cost,
-        export_revenue_rs=export_rev,
-        fuel_cost_rs=fuel_cost,
-        cost_rs=import_cost - export_rev + fuel_cost,
-    )
-    return PlantState(t, soc, pdg), result
+    m.update(t_end=t, t_mean=t_mean / n_sub, flow=flow_acc / n_sub, soc=soc, pdg=pdg)
+    return m

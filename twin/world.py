@@ -181,7 +181,7 @@ class World:
             take = min(left, spd - k)
             a, b = k * s, (k + take) * s
 
-            def sub_mean(x):
+            def sub_mean(x, a=a, b=b, take=take):
                 return x[a:b].reshape((take, s) + x.shape[1:]).mean(axis=1)
 
             for key, val in (
