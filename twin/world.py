@@ -130,7 +130,7 @@ class World:
         gains_nom, _, nh_nom = internal_loads(date, hours, bld.floor_area_m2, sc.loads, p.base_load_kw,
                                               realised=False)
         price = price_profile_rs_per_kwh(sc.price.source, [date], slot_s=p.slot_s, seed=sc.price.seed,
-                                         flat_rs_per_kwh=sc.price.flat_rs_per_kwh)[0]
+                                         flat_rs_per_kwh=sc.price.flat_rs_per_kwh if sc.price.source == "flat" else None)[0]
         slots = p.slots_per_day
         slot_h = p.slot_s / 3600.0
         start = np.arange(slots) * slot_h
