@@ -1,0 +1,237 @@
+"""The live subcommands of ``cotwin``: twin, estimate, control, record, run, inspect, replay.
+
+``bridge.cli`` calls :func:`add_subcommands`; each ``cmd_*`` wraps an importable function (the tests
+call those directly) and prints a table for people or one JSON object with ``--json``.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from .session import add_zenoh_args, zenoh_options
+
+__all__ = ["add_subcommands"]
+
+
+def _controller_options(args) -> dict:
+    opts = {}
+    for key in ("horizon", "w_e", "w_c", "checkpoint"):
+        v = getattr(args, key, None)
+        if v is not None:
+            opts[key] = v
+    return opts
+
+
+def _print(obj, as_json: bool, text: str | None = None) -> None:
+    if as_json:
+        print(json.dumps(obj, default=str))
+    elif text is not None:
+        print(text)
+
+
+# ---------------------------------------------------------------------------------------------
+def cmd_twin(args) -> int:
+    from .twin_node import TwinOptions, run_twin
+
+    opts = TwinOptions(scenario=args.scenario, days=args.days, seed=args.seed, clock=args.clock, speed=args.speed,
+                       timeout_s=args.timeout, absent_wait_s=args.absent_wait, horizon=args.horizon_slots,
+                       forecast_error=args.forecast_error, sensor_noise=not args.no_sensor_noise,
+                       building_index=args.building_index, wait_for=[r for r in args.wait_for.split(",") if r],
+                       start_timeout_s=args.start_timeout, summary=args.summary, trajectory=args.out)
+    summary = run_twin(opts, site=args.site, building=args.building, **zenoh_options(args))
+    short = {k: summary[k] for k in ("site", "building", "scenario", "slots", "complete", "fallback_slots",
+                                     "latency_ms", "kpis")}
+    if args.json:
+        print(json.dumps(short))
+    else:
+        from twin.kpi import format_kpi_table
+
+        print(format_kpi_table(summary["kpis"], f"cotwin twin {args.building}: {summary['slots']} slots, "
+                                                f"{len(summary['fallback_slots'])} on fallback"))
+    return 0
+
+
+def cmd_estimate(args) -> int:
+    from .estimator_node import run_estimator
+
+    out = run_estimator(site=args.site, building=args.building, estimator=args.estimator, scenario=args.scenario,
+                        config_timeout_s=args.config_timeout, **zenoh_options(args))
+    _print(out, args.json, f"cotwin estimate: {out['estimates']} estimates published")
+    return 0
+
+
+def cmd_control(args) -> int:
+    from .controller_node import run_controller
+
+    out = run_controller(site=args.site, building=args.building, controller=args.controller,
+                         options=_controller_options(args), seed=args.seed, source=args.source,
+                         scenario=args.scenario, estimate_wait_s=args.estimate_wait,
+                         config_timeout_s=args.config_timeout, **zenoh_options(args))
+    _print(out, args.json, f"cotwin control: {out['commands']} commands published")
+    return 0
+
+
+def cmd_record(args) -> int:
+    from .recorder import run_recorder
+
+    out = run_recorder(path=args.out, site=args.site, serve=args.serve, buildings=args.buildings or None,
+                       **zenoh_options(args))
+    _print(out, args.json, f"cotwin record: {out['messages']} messages into {out['path']}")
+    return 0
+
+
+def cmd_run(args) -> int:
+    from .launcher import RunOptions, format_run, run
+
+    opts = RunOptions(scenario=args.scenario, controller=args.controller, options=_controller_options(args),
+                      days=args.days, seed=args.seed, record=args.record, no_record=args.no_record,
+                      estimator=args.estimator, buildings=args.buildings, site=args.site, listen=args.listen,
+                      connect=args.connect, mode=args.mode, clock=args.clock, speed=args.speed,
+                      timeout_s=args.timeout, sensor_noise=not args.no_sensor_noise,
+                      forecast_error=args.forecast_error, log_dir=args.log_dir, progress=not args.json,
+                      serve=args.serve)
+    result = run(opts)
+    if args.json:
+        print(json.dumps(result, default=str))
+    else:
+        print(format_run(result))
+    return 0 if result.get("complete") else 1
+
+
+def cmd_inspect(args) -> int:
+    from .inspect import format_inspection, inspect_recording
+
+    out = inspect_recording(args.file)
+    if args.json:
+        print(json.dumps(out, default=str))
+    else:
+        print(format_inspection(out))
+    return 0
+
+
+def cmd_replay(args) -> int:
+    from .replay import ReplayOptions, format_replay, replay
+
+    opts = ReplayOptions(path=args.file, speed=args.speed, timeout_s=args.timeout, record=args.record,
+                         no_record=args.no_record, controller=args.controller, options=_controller_options(args),
+                         seed=args.seed, estimator=args.estimator, launch=not args.external, site=args.site,
+                         listen=args.listen, connect=args.connect, mode=args.mode, log_dir=args.log_dir)
+    result = replay(opts)
+    if args.json:
+        print(json.dumps(result, default=str))
+    else:
+        print(format_replay(result))
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------
+def _scenario_arg(s, required_default: str | None = "kolkata-summer") -> None:
+    if required_default:
+        s.add_argument("--scenario", default=required_default, help="shipped scenario name or path to a .toml")
+    else:
+        s.add_argument("--scenario", help="scenario of the plant model (default: ask the twin's config)")
+
+
+def add_subcommands(sub, add_controller_args) -> None:
+    from .launcher import DEFAULT_CONTROLLER
+
+    s = sub.add_parser("twin", help="the plant as a Zenoh process (measurements, forecasts, truth)")
+    _scenario_arg(s)
+    s.add_argument("--days", type=int, default=1)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
+    s.add_argument("--speed", type=float, default=1.0, help="realtime clock: simulated seconds per wall second")
+    s.add_argument("--timeout", type=float, default=10.0, help="longest wait for a slot's command [s]")
+    s.add_argument("--absent-wait", type=float, default=0.2,
+                   help="wait for a command while the controller's liveliness is gone [s]")
+    s.add_argument("--horizon-slots", type=int, default=48, help="forecast horizon to publish [slots]")
+    s.add_argument("--forecast-error", choices=["none", "low", "medium", "high"])
+    s.add_argument("--no-sensor-noise", action="store_true", help="ignore the scenario's sensor errors")
+    s.add_argument("--building-index", type=int, default=0, help="offsets the sensor seed in a fleet")
+    s.add_argument("--wait-for", default="", help="roles to wait for before slot 0, e.g. controller,recorder")
+    s.add_argument("--start-timeout", type=float, default=60.0)
+    s.add_argument("--summary", help="write the summary JSON here at the end")
+    s.add_argument("--out", help="write the trajectory (.csv or .parquet) here at the end")
+    s.add_argument("--json", action="store_true")
+    add_zenoh_args(s)
+    s.set_defaults(func=cmd_twin)
+
+    s = sub.add_parser("estimate", help="Kalman estimator as a Zenoh process")
+    _scenario_arg(s, None)
+    s.add_argument("--estimator", choices=["kalman", "passthrough"], default="kalman")
+    s.add_argument("--config-timeout", type=float, default=60.0)
+    s.add_argument("--json", action="store_true")
+    add_zenoh_args(s)
+    s.set_defaults(func=cmd_estimate)
+
+    s = sub.add_parser("control", help="a controller as a Zenoh process")
+    _scenario_arg(s, None)
+    s.add_argument("--controller", default="rule", help="rule, empc, mpc, combo, ddpg, td3")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--source", choices=["measurement", "estimate"], default="estimate",
+                   help="act on the estimator's estimate (default) or the raw measurement")
+    s.add_argument("--estimate-wait", type=float, default=2.0, help="longest wait for a slot's estimate [s]")
+    s.add_argument("--config-timeout", type=float, default=60.0)
+    s.add_argument("--json", action="store_true")
+    add_controller_args(s)
+    add_zenoh_args(s)
+    s.set_defaults(func=cmd_control)
+
+    s = sub.add_parser("record", help="record cotwin/** into a Rerun .rrd (headless)")
+    s.add_argument("--out", help="path of the .rrd (default recordings/cotwin-<time>.rrd)")
+    s.add_argument("--serve", action="store_true", help="also serve a live Rerun viewer stream (gRPC)")
+    s.add_argument("--buildings", nargs="*", help="buildings to expect (declares their recorder tokens)")
+    s.add_argument("--json", action="store_true")
+    add_zenoh_args(s, building=False)
+    s.set_defaults(func=cmd_record)
+
+    s = sub.add_parser("run", help="twin, estimator, controller and recorder as processes, lockstep to the end")
+    _scenario_arg(s)
+    s.add_argument("--controller", default=DEFAULT_CONTROLLER,
+                   help=f"controller (default {DEFAULT_CONTROLLER}, or rule if that is not available)")
+    s.add_argument("--days", type=int, default=1)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--record", help="path of the .rrd (default recordings/run-<scenario>-<controller>-<time>.rrd)")
+    s.add_argument("--no-record", action="store_true", help="run without a recorder")
+    s.add_argument("--serve", action="store_true", help="the recorder also serves a live viewer stream")
+    s.add_argument("--estimator", choices=["kalman", "passthrough", "none"], default="kalman")
+    s.add_argument("--buildings", type=int, default=1, help="number of buildings (twins) under the site")
+    s.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
+    s.add_argument("--speed", type=float, default=1.0)
+    s.add_argument("--timeout", type=float, default=30.0, help="twin's longest wait for a command [s]")
+    s.add_argument("--no-sensor-noise", action="store_true")
+    s.add_argument("--forecast-error", choices=["none", "low", "medium", "high"])
+    s.add_argument("--log-dir", help="keep the processes' logs here")
+    s.add_argument("--json", action="store_true")
+    add_controller_args(s)
+    add_zenoh_args(s, building=False)
+    s.set_defaults(func=cmd_run)
+
+    s = sub.add_parser("inspect", help="what a .rrd recording holds, and the KPIs of its measurements")
+    s.add_argument("file")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_inspect)
+
+    s = sub.add_parser("replay", help="publish a recording's measurements and forecasts again")
+    s.add_argument("file")
+    s.add_argument("--speed", type=float, help="pace: simulated seconds per wall second (default: lockstep)")
+    s.add_argument("--timeout", type=float, default=30.0, help="lockstep: longest wait for a command [s]")
+    s.add_argument("--record", help="record what the processes decide into this .rrd")
+    s.add_argument("--no-record", action="store_true")
+    s.add_argument("--controller", default="rule")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--estimator", choices=["kalman", "passthrough", "none"], default="none")
+    s.add_argument("--external", action="store_true",
+                   help="start no estimator, controller or recorder: only publish (bring your own processes)")
+    s.add_argument("--log-dir")
+    s.add_argument("--json", action="store_true")
+    add_controller_args(s)
+    add_zenoh_args(s, building=False)
+    s.set_defaults(func=cmd_replay)
+
+
+def _main() -> int:  # pragma: no cover - convenience for `python -m bridge.commands`
+    from .cli import main
+
+    return main(sys.argv[1:])

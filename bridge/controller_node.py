@@ -1,0 +1,165 @@
+"""``cotwin control``: a supervisor (rule, MPC, DRL: whatever :func:`controllers.base.make_controller`
+builds) as a Zenoh process.
+
+For each slot k it collects the measurement and the forecast of slot k and, with ``--source estimate``,
+the estimate of slot k; then it rebuilds the :class:`twin.interface.Observation` (the estimate's zone
+temperatures, disturbances and SOC replace the readings when there is one), asks the controller, and
+publishes the command of slot k and its diagnostics (act time, status, the controller's own figures,
+predicted trajectories under keys ending ``_plan``).
+
+Waiting for the estimate: at most ``estimate_wait_s`` after the measurement, and not at all while the
+estimator's liveliness token is absent -- then the measurement is used (the readings, with a missing
+one replaced by its last valid value) and the diagnostics say ``source: measurement``. A controller that
+raises, or returns a non-finite command, is answered with its safe setpoints and ``status: error``.
+A measurement marked ``final`` gets no command. A measurement of slot 0 after later slots means a new
+run (or a replay) has begun: the controller is reset.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+
+import numpy as np
+
+from controllers.base import make_controller
+from twin.scenario import Scenario, load_scenario
+
+from .convert import ReadingFiller, forecast_from_msg, observation_from
+from .estimator_node import fetch_scenario
+from .messages import CommandMsg, Estimate, ForecastMsg, Measurement, encode, jsonable
+from .session import NodeBase
+
+__all__ = ["run_controller", "SOURCES"]
+
+log = logging.getLogger("cotwin.control")
+
+SOURCES = ("measurement", "estimate")
+
+
+class _Slot:
+    __slots__ = ("m", "f", "e", "t_ready")
+
+    def __init__(self):
+        self.m: Measurement | None = None
+        self.f: ForecastMsg | None = None
+        self.e: Estimate | None = None
+        self.t_ready: float | None = None
+
+
+def run_controller(*, site: str, building: str, controller: str = "rule", options: dict | None = None, seed: int = 0,
+                   source: str = "measurement", scenario: str | Scenario | None = None, listen=(), connect=(),
+                   mode: str = "peer", estimate_wait_s: float = 2.0, config_timeout_s: float = 60.0) -> dict:
+    """Run the controller node until SIGINT/SIGTERM; returns its counters."""
+    if source not in SOURCES:
+        raise ValueError(f"source must be one of {SOURCES}, got {source!r}")
+    ctrl = make_controller(controller, **(options or {}))  # unknown names fail here, before any session
+    sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
+    node = NodeBase("controller", site, building, list(listen), list(connect), mode)
+    node.stop.install()
+    with node:
+        keys = node.keys
+        node.subscribe(keys.measurement)
+        node.subscribe(keys.forecast)
+        if source == "estimate":
+            node.subscribe(keys.estimate)
+        if sc is None:
+            sc, _ = fetch_scenario(node, config_timeout_s)
+        node.n_zones = sc.n_zones
+        ctrl.reset(sc, seed)
+        horizon = int(getattr(ctrl, "horizon", None) or sc.params.slots_per_day)
+        log.info("controller %s for %s/%s (source %s, horizon %d)", controller, site, building, source, horizon)
+        filler = ReadingFiller(sc.n_zones, sc.comfort.setpoint_c, sc.initial.soc)
+        pending: dict[int, _Slot] = {}
+        last_acted = -1
+        stats = {"commands": 0, "errors": 0, "from_measurement": 0, "from_estimate": 0, "short_forecasts": 0,
+                 "act_ms_max": 0.0, "resets": 0}
+        node.extra_diagnostics = stats
+        warned_short = False
+        while not node.stop:
+            wait = 0.5
+            waiting = [s for k, s in pending.items() if k > last_acted and s.t_ready is not None]
+            if waiting:
+                wait = max(0.0, min(s.t_ready for s in waiting) + estimate_wait_s - time.perf_counter())
+            item = node.inbox.get(wait)
+            if item is not None:
+                msg = node.decode(item)
+                if isinstance(msg, (Measurement, ForecastMsg, Estimate)):
+                    if msg.slot == 0 and last_acted > 0 and isinstance(msg, Measurement):
+                        log.info("controller: slot 0 again: a new run, resetting %s", controller)
+                        ctrl.reset(sc, seed)
+                        filler = ReadingFiller(sc.n_zones, sc.comfort.setpoint_c, sc.initial.soc)
+                        pending.clear()
+                        last_acted = -1
+                        stats["resets"] += 1
+                    if msg.slot > last_acted:
+                        slot = pending.setdefault(msg.slot, _Slot())
+                        if isinstance(msg, Measurement):
+                            slot.m = msg
+                        elif isinstance(msg, ForecastMsg):
+                            slot.f = msg
+                        else:
+                            slot.e = msg
+                        if slot.m is not None and slot.f is not None and slot.t_ready is None:
+                            slot.t_ready = time.perf_counter()
+                    else:
+                        node.counters.ignored[item.key.rsplit("/", 1)[-1]] += 1
+            # the newest slot whose measurement and forecast are in
+            ready = [k for k, s in pending.items() if k > last_acted and s.m is not None and s.f is not None]
+            if not ready:
+                continue
+            k = max(ready)
+            s = pending[k]
+            if s.m.final:
+                last_acted = k
+                pending.clear()
+                continue
+            use_estimate = source == "estimate" and s.e is not None
+            if source == "estimate" and s.e is None and node.alive("estimator") and \
+                    time.perf_counter() < s.t_ready + estimate_wait_s:
+                continue  # the estimate of this slot is on its way
+            act(node, ctrl, controller, s, use_estimate, filler, horizon, stats)
+            if s.f.horizon < horizon and not warned_short:
+                log.warning("controller: forecasts hold %d slots, the controller asks for %d", s.f.horizon, horizon)
+                warned_short = True
+            last_acted = k
+            for old in [j for j in pending if j <= k]:
+                del pending[old]
+        return {"counters": node.counters.as_dict(), **stats}
+
+
+def act(node: NodeBase, ctrl, name: str, s: _Slot, use_estimate: bool, filler: ReadingFiller, horizon: int,
+        stats: dict) -> None:
+    meas = s.m
+    hdr = meas.header()
+    node.last_header = hdr
+    obs = observation_from(meas, filler, s.e if use_estimate else None)
+    fc = forecast_from_msg(s.f, horizon)
+    if s.f.horizon < horizon:
+        stats["short_forecasts"] += 1
+    status = "ok"
+    t0 = time.perf_counter()
+    try:
+        sp = ctrl.act(obs, fc)
+        flow = np.asarray(sp.flow_kg_s, float).reshape(-1)
+        if flow.shape != (len(meas.zone_temperature_c),) or not (np.isfinite(flow).all() and
+                                                                 math.isfinite(sp.battery_kw) and
+                                                                 math.isfinite(sp.dg_kw)):
+            raise ValueError(f"controller returned a non-finite or misshapen command: {sp}")
+    except Exception as e:  # noqa: BLE001 - a failing controller must not stop the loop
+        log.exception("controller %s failed at slot %d: %s; sending its safe setpoints", name, meas.slot, e)
+        status = "error"
+        stats["errors"] += 1
+        sp = ctrl.safe_setpoints(obs)
+        flow = np.asarray(sp.flow_kg_s, float)
+    act_ms = (time.perf_counter() - t0) * 1e3
+    cmd = CommandMsg(**hdr, flow_kg_s=[max(float(x), 0.0) for x in flow], battery_kw=float(sp.battery_kw),
+                     dg_kw=max(float(sp.dg_kw), 0.0), controller=name, act_ms=act_ms,
+                     source="estimate" if use_estimate else "measurement")
+    node.put(node.keys.command, encode(cmd))
+    stats["commands"] += 1
+    stats["from_estimate" if use_estimate else "from_measurement"] += 1
+    stats["act_ms_max"] = max(stats["act_ms_max"], act_ms)
+    node.publish_diagnostics(hdr, act_ms=act_ms, status=status, controller=name, source=cmd.source,
+                             diagnostics=jsonable(getattr(ctrl, "diagnostics", {}) or {}))

@@ -1,0 +1,176 @@
+"""``cotwin estimate``: the state estimator as a Zenoh process.
+
+Subscribes to the measurements and forecasts of one building and publishes, for every measurement of
+slot k, the estimate of slot k (zone temperatures, unmeasured gain per zone, SOC, covariance). The
+filter is :class:`controllers.estimator.ZoneEstimator` (``--estimator kalman``); ``passthrough`` hands
+the readings on (the last valid one for a missing reading) with the sensors' variances, for comparison
+and for plants without a model.
+
+The estimator predicts through missing readings (null) itself. A measurement that arrives out of order
+(an older slot than the last one estimated) is ignored; a gap of several slots is bridged by one update
+with the newest measurement's inputs (the estimator's model is a one-slot model: a longer gap widens
+the covariance by one slot's process noise only, and the log says so).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+
+import numpy as np
+
+from twin.scenario import Scenario, load_scenario
+
+from .convert import estimator_input
+from .messages import ConfigMsg, Estimate, ForecastMsg, Measurement, decode, jsonable
+from .session import NodeBase
+
+__all__ = ["ESTIMATORS", "PassThroughEstimator", "make_estimator", "run_estimator", "fetch_scenario"]
+
+log = logging.getLogger("cotwin.estimate")
+
+ESTIMATORS = ("kalman", "passthrough")
+
+
+class PassThroughEstimator:
+    """The readings as the estimate: missing ones hold their last value; disturbances 0."""
+
+    name = "passthrough"
+
+    def __init__(self, scenario: Scenario):
+        self.n = scenario.n_zones
+        s = scenario.sensors
+        self.var_t = max(s.temperature_noise_c, 0.05) ** 2
+        self.var_soc = max(s.soc_noise, 0.002) ** 2
+        self.initial_soc = scenario.initial.soc
+        self.diagnostics: dict = {}
+
+    def reset(self, first: dict) -> None:
+        t = [v for v in first["zone_temperature_c"] if v is not None]
+        mean = float(np.mean(t)) if t else 25.0
+        self.t = np.array([mean if v is None else v for v in first["zone_temperature_c"]], float)
+        self.soc = first.get("soc") if first.get("soc") is not None else self.initial_soc
+        self.age = np.zeros(self.n)
+
+    def update(self, m: dict) -> dict:
+        temps = m["zone_temperature_c"]
+        missing = [i for i, v in enumerate(temps) if v is None]
+        self.t = np.array([self.t[i] if v is None else v for i, v in enumerate(temps)], float)
+        self.age = np.where([v is None for v in temps], self.age + 1, 0)
+        if m.get("soc") is not None:
+            self.soc = float(m["soc"])
+        var = np.concatenate([self.var_t * (1 + self.age), np.ones(self.n), [self.var_soc]])
+        return {"zone_temperature_c": self.t.tolist(), "disturbance_kw": [0.0] * self.n, "soc": float(self.soc),
+                "covariance": np.diag(var).tolist(), "zone_temperature_std_c": np.sqrt(var[:self.n]).tolist(),
+                "innovation_rejected": [], "predicted_only": missing}
+
+
+def make_estimator(kind: str, scenario: Scenario, **options):
+    if kind == "passthrough":
+        return PassThroughEstimator(scenario)
+    if kind == "kalman":
+        from controllers.estimator import ZoneEstimator
+
+        est = ZoneEstimator(scenario, **options)
+        est.name = "kalman"
+        return est
+    raise ValueError(f"unknown estimator {kind!r}; known: {', '.join(ESTIMATORS)}")
+
+
+def fetch_scenario(node: NodeBase, timeout_s: float) -> tuple[Scenario, ConfigMsg]:
+    """Ask the building's ``config`` queryable for the scenario (retrying until ``timeout_s``)."""
+    from .twin_node import scenario_from_config
+
+    deadline = time.monotonic() + timeout_s
+    last_error = "no answer"
+    while not node.stop and time.monotonic() < deadline:
+        for reply in node.session.get(node.keys.config, timeout=min(2.0, max(deadline - time.monotonic(), 0.1))):
+            if reply.ok is None:
+                last_error = "error reply"
+                continue
+            try:
+                cfg = decode(reply.ok.payload.to_bytes(), kind="config", site=node.site, building=node.building)
+                return scenario_from_config(cfg), cfg
+            except ValueError as e:  # MessageError or a scenario that does not build
+                node.counters.reject("config", str(e), node.role)
+                last_error = str(e)
+        node.stop.wait(0.1)
+    raise ValueError(f"no valid config from {node.keys.config} within {timeout_s:.0f} s ({last_error}); "
+                     "is the twin running, or pass --scenario")
+
+
+def run_estimator(*, site: str, building: str, estimator: str = "kalman", scenario: str | Scenario | None = None,
+                  listen=(), connect=(), mode: str = "peer", config_timeout_s: float = 60.0,
+                  options: dict | None = None) -> dict:
+    """Run the estimator node until SIGINT/SIGTERM; returns its counters."""
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"unknown estimator {estimator!r}; known: {', '.join(ESTIMATORS)}")
+    sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
+    node = NodeBase("estimator", site, building, list(listen), list(connect), mode)
+    node.stop.install()
+    with node:
+        keys = node.keys
+        node.subscribe(keys.measurement)
+        node.subscribe(keys.forecast)
+        if sc is None:
+            sc, _ = fetch_scenario(node, config_timeout_s)
+        node.n_zones = sc.n_zones
+        est = make_estimator(estimator, sc, **(options or {}))
+        log.info("estimator %s for %s/%s: %d zones", estimator, site, building, sc.n_zones)
+        forecasts: dict[int, ForecastMsg] = {}
+        previous: Measurement | None = None
+        started = False
+        stats = {"estimates": 0, "gaps": 0, "out_of_order": 0, "update_ms_max": 0.0}
+        node.extra_diagnostics = stats
+        while not node.stop:
+            item = node.inbox.get(0.5)
+            if item is None:
+                continue
+            msg = node.decode(item)
+            if msg is None:
+                continue
+            if isinstance(msg, ForecastMsg):
+                forecasts[msg.slot] = msg
+                for k in [k for k in forecasts if k < msg.slot - 2]:
+                    del forecasts[k]
+                continue
+            if not isinstance(msg, Measurement):
+                continue
+            if previous is not None and msg.slot <= previous.slot:
+                if msg.slot == 0 and previous.slot > 0:  # a new run (or a replay) from the start: start afresh
+                    log.info("estimator: slot 0 again: a new run, resetting")
+                    started, previous = False, None
+                else:
+                    stats["out_of_order"] += 1
+                    continue
+            if previous is not None and msg.slot > previous.slot + 1:
+                stats["gaps"] += 1
+                log.info("estimator: gap of %d slots before slot %d", msg.slot - previous.slot - 1, msg.slot)
+            m = estimator_input(msg, previous, forecasts.get(msg.slot - 1))
+            t0 = time.perf_counter()
+            try:
+                if not started:
+                    est.reset(m)
+                    started = True
+                out = est.update(m)
+            except (ValueError, np.linalg.LinAlgError) as e:
+                node.counters.reject("measurement", f"estimator refused it: {e}", node.role)
+                continue
+            ms = (time.perf_counter() - t0) * 1e3
+            stats["update_ms_max"] = max(stats["update_ms_max"], ms)
+            previous = msg
+            hdr = msg.header()
+            node.last_header = hdr
+            soc = min(max(float(out["soc"]), 0.0), 1.0)
+            cov = [[v if math.isfinite(v) else 1e6 for v in row] for row in out["covariance"]]
+            node.put(keys.estimate, Estimate(**hdr, zone_temperature_c=list(out["zone_temperature_c"]),
+                                             disturbance_kw=list(out["disturbance_kw"]), soc=soc, covariance=cov,
+                                             estimator=estimator,
+                                             innovation_rejected=list(out.get("innovation_rejected", [])),
+                                             predicted_only=list(out.get("predicted_only", []))))
+            stats["estimates"] += 1
+            diag = jsonable(getattr(est, "diagnostics", {}) or {})
+            node.publish_diagnostics(hdr, update_ms=ms, estimator_diagnostics=diag,
+                                     zone_temperature_std_c=out.get("zone_temperature_std_c"))
+        return {"counters": node.counters.as_dict(), **stats}

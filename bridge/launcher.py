@@ -1,0 +1,379 @@
+"""``cotwin run``: twin(s), estimator(s), controller(s) and the recorder as separate OS processes over
+Zenoh on loopback, lockstep to the end; then a clean stop and the KPIs.
+
+Topology: every process is a Zenoh peer with its own listen endpoint (``tcp/127.0.0.1:<free port>``)
+and connects to the endpoints of every process started before it (the launcher's own session first),
+so each pair of processes has one direct link; multicast scouting is off and no router is needed.
+``--connect E`` makes every process also connect to E (a Zenoh router, or a peer on another machine);
+``--listen E`` adds E to the launcher's own session so that processes elsewhere can join through it
+(gossip then introduces them to the other peers; they need listen endpoints of their own).
+``--mode client`` runs every process as a client of the router(s) given by ``--connect``.
+
+Stop order: the twins end by themselves after the closing measurement; then the controllers and
+estimators get SIGTERM (they undeclare their tokens and publish final diagnostics), then the recorder
+(it drains its queue and closes the .rrd). The KPIs come from each twin's own trajectory (its summary).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .keys import parse_key
+from .messages import Diagnostics, MessageError, decode
+from .session import DEFAULT_SITE, loopback_endpoint, zenoh_config
+
+__all__ = ["DEFAULT_CONTROLLER", "FALLBACK_CONTROLLER", "RunOptions", "run", "format_run", "resolve_controller",
+           "Proc", "stop_processes"]
+
+log = logging.getLogger("cotwin.run")
+
+#: The controller ``cotwin run`` uses when none is named (the issue's choice: the economic MPC).
+DEFAULT_CONTROLLER = "mpc"
+#: Used instead of the default when the default cannot be built here (with a message saying so).
+FALLBACK_CONTROLLER = "rule"
+ESTIMATOR_CHOICES = ("kalman", "passthrough", "none")
+
+
+@dataclass
+class RunOptions:
+    scenario: str = "kolkata-summer"
+    controller: str = DEFAULT_CONTROLLER
+    options: dict = field(default_factory=dict)
+    days: int = 1
+    seed: int = 0
+    record: str | None = None
+    no_record: bool = False
+    estimator: str = "kalman"
+    buildings: int = 1
+    site: str = DEFAULT_SITE
+    listen: list[str] = field(default_factory=list)
+    connect: list[str] = field(default_factory=list)
+    mode: str = "peer"
+    clock: str = "lockstep"
+    speed: float = 1.0
+    timeout_s: float = 30.0
+    absent_wait_s: float = 0.2
+    sensor_noise: bool = True
+    forecast_error: str | None = None
+    log_dir: str | None = None
+    progress: bool = False
+    serve: bool = False
+    start_timeout_s: float = 90.0
+    verbose: bool = True
+    """Children log at INFO level into their log files."""
+
+    def __post_init__(self) -> None:
+        if self.estimator not in ESTIMATOR_CHOICES:
+            raise ValueError(f"estimator must be one of {ESTIMATOR_CHOICES}, got {self.estimator!r}")
+        if not 1 <= self.buildings <= 50:
+            raise ValueError(f"buildings must be in 1..50, got {self.buildings}")
+        if self.days < 1:
+            raise ValueError(f"days must be >= 1, got {self.days}")
+        if self.mode == "client" and not self.connect:
+            raise ValueError("--mode client needs --connect with the router's endpoint")
+
+
+def resolve_controller(name: str, options: dict) -> tuple[str, int, str | None]:
+    """(controller name to use, its horizon, a note if the default was replaced)."""
+    from controllers.base import make_controller
+
+    try:
+        ctrl = make_controller(name, **options)
+        return name, int(getattr(ctrl, "horizon", 48) or 48), None
+    except ValueError as e:
+        if name != DEFAULT_CONTROLLER or not str(e).startswith("unknown controller"):
+            raise
+        note = (f"controller {name!r} is not available in this installation ({e}); "
+                f"running {FALLBACK_CONTROLLER!r} instead")
+        log.warning("run: %s", note)
+        ctrl = make_controller(FALLBACK_CONTROLLER)
+        return FALLBACK_CONTROLLER, int(getattr(ctrl, "horizon", 48) or 48), note
+
+
+class Proc:
+    """One child process: ``python -m bridge.cli <argv>`` with its output in a log file."""
+
+    def __init__(self, role: str, building: str | None, argv: list[str], log_dir: Path, verbose: bool = True):
+        self.role, self.building = role, building
+        self.name = role if building is None else f"{role}-{building}"
+        self.log_path = log_dir / f"{self.name}.log"
+        self.out_path = log_dir / f"{self.name}.out"
+        cmd = [sys.executable, "-m", "bridge.cli"] + (["-v"] if verbose else []) + argv
+        self.cmd = cmd
+        self._log = open(self.log_path, "w")  # noqa: SIM115 - closed in wait()
+        self._out = open(self.out_path, "w")  # noqa: SIM115
+        self.popen = subprocess.Popen(cmd, stdout=self._out, stderr=self._log, stdin=subprocess.DEVNULL)
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    def poll(self):
+        return self.popen.poll()
+
+    def terminate(self) -> None:
+        if self.popen.poll() is None:
+            self.popen.send_signal(signal.SIGTERM)
+
+    def wait(self, timeout: float) -> int | None:
+        try:
+            rc = self.popen.wait(timeout)
+        except subprocess.TimeoutExpired:
+            log.warning("run: %s (pid %d) did not stop within %.0f s: killing it", self.name, self.pid, timeout)
+            self.popen.kill()
+            rc = self.popen.wait(5)
+        self._log.close()
+        self._out.close()
+        return rc
+
+    def log_tail(self, lines: int = 15) -> str:
+        try:
+            return "\n".join(self.log_path.read_text().splitlines()[-lines:])
+        except OSError:
+            return ""
+
+
+def stop_processes(procs: list[Proc], timeout: float = 10.0) -> dict[str, int | None]:
+    for p in procs:
+        p.terminate()
+    return {p.name: p.wait(timeout) for p in procs}
+
+
+def _zenoh_argv(listen: list[str], connect: list[str], mode: str, site: str, building: str | None) -> list[str]:
+    argv = ["--site", site, "--mode", mode]
+    if building is not None:
+        argv += ["--building", building]
+    for ep in listen:
+        argv += ["--listen", ep]
+    for ep in connect:
+        argv += ["--connect", ep]
+    return argv
+
+
+def _controller_argv(options: dict) -> list[str]:
+    flags = {"horizon": "--horizon", "w_e": "--w-e", "w_c": "--w-c", "checkpoint": "--checkpoint"}
+    argv = []
+    for k, v in options.items():
+        if k not in flags:
+            raise ValueError(f"controller option {k!r} cannot be passed to a controller process")
+        argv += [flags[k], str(v)]
+    return argv
+
+
+class _Watcher:
+    """The launcher's own Zenoh session: progress from the twins, last diagnostics of every process."""
+
+    def __init__(self, session, site: str, total: int, progress: bool):
+        self.latest: dict[str, dict] = {}
+        self.rejected = 0
+        self.total = total
+        self.done_slots: dict[str, int] = {}
+        self.bar = None
+        if progress and sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc="cotwin run", unit="slot", file=sys.stderr, leave=False,
+                            dynamic_ncols=True)
+        self.sub = session.declare_subscriber(f"cotwin/{site}/*/diagnostics/*", self._cb)
+
+    def _cb(self, sample) -> None:
+        key = str(sample.key_expr)
+        info = parse_key(key)
+        try:
+            msg = decode(sample.payload.to_bytes(), kind="diagnostics", site=info.site if info else None,
+                         building=info.building if info else None)
+        except MessageError:
+            self.rejected += 1
+            return
+        assert isinstance(msg, Diagnostics)
+        self.latest[f"{msg.role}/{msg.building}"] = msg.data
+        if msg.role == "twin":
+            self.done_slots[msg.building] = msg.slot + 1
+            if self.bar is not None:
+                self.bar.n = sum(self.done_slots.values())
+                self.bar.refresh()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+        try:
+            self.sub.undeclare()
+        except Exception:  # noqa: BLE001
+            pass
+
+
+def run(opts: RunOptions) -> dict:
+    """Start the processes, run lockstep to the end, stop them; the KPIs and where things are."""
+    import zenoh
+
+    from twin.scenario import load_scenario
+    from twin.sim import run_dates
+
+    t_launch = time.time()
+    sc = load_scenario(opts.scenario)
+    dates = run_dates(sc, opts.days)  # checks days against the scenario
+    controller, horizon, note = resolve_controller(opts.controller, dict(opts.options))
+    ctrl_argv = _controller_argv(opts.options)
+    buildings = [f"b{i + 1}" for i in range(opts.buildings)]
+    record = None
+    if not opts.no_record:
+        from .recorder import default_recording_path
+
+        record = Path(opts.record) if opts.record else default_recording_path(
+            f"run-{sc.name}-{controller}")
+        if record.suffix != ".rrd":
+            raise ValueError(f"--record must end in .rrd, got {str(record)!r}")
+    keep_logs = opts.log_dir is not None
+    log_dir = Path(opts.log_dir) if keep_logs else Path(tempfile.mkdtemp(prefix="cotwin-run-"))
+    log_dir.mkdir(parents=True, exist_ok=True)
+    peer = opts.mode == "peer"
+
+    def endpoints() -> tuple[list[str], list[str]]:
+        """(listen, connect) for the next process: its own endpoint; every earlier one."""
+        if not peer:
+            return [], list(opts.connect)
+        mine = loopback_endpoint()
+        earlier = list(started) + list(opts.connect)
+        started.append(mine)
+        return [mine], earlier
+
+    started: list[str] = []
+    procs: list[Proc] = []
+    twins: dict[str, Proc] = {}
+    result: dict = {"scenario": sc.name, "controller": controller, "controller_requested": opts.controller,
+                    "estimator": opts.estimator, "days": opts.days, "seed": opts.seed, "site": opts.site,
+                    "dates": [d.isoformat() for d in dates], "recording": str(record) if record else None,
+                    "buildings": {}, "complete": False}
+    if note:
+        result["note"] = note
+    my_listen, my_connect = endpoints()
+    conf = zenoh_config(my_listen + list(opts.listen), my_connect, opts.mode)
+    session = zenoh.open(conf)
+    watcher = _Watcher(session, opts.site, len(dates) * sc.params.slots_per_day * len(buildings), opts.progress)
+    try:
+        if record is not None:
+            ls, cn = endpoints()
+            argv = ["record", "--out", str(record)] + (["--serve"] if opts.serve else [])
+            procs.append(Proc("recorder", None, argv + _zenoh_argv(ls, cn, opts.mode, opts.site, None), log_dir,
+                              opts.verbose))
+        for b in buildings:
+            if opts.estimator != "none":
+                ls, cn = endpoints()
+                argv = ["estimate", "--estimator", opts.estimator]
+                procs.append(Proc("estimator", b, argv + _zenoh_argv(ls, cn, opts.mode, opts.site, b), log_dir,
+                                  opts.verbose))
+            ls, cn = endpoints()
+            argv = ["control", "--controller", controller, "--seed", str(opts.seed),
+                    "--source", "measurement" if opts.estimator == "none" else "estimate"] + ctrl_argv
+            procs.append(Proc("controller", b, argv + _zenoh_argv(ls, cn, opts.mode, opts.site, b), log_dir,
+                              opts.verbose))
+        for i, b in enumerate(buildings):
+            ls, cn = endpoints()
+            wait_for = ["controller"] + (["estimator"] if opts.estimator != "none" else []) + \
+                (["recorder"] if record is not None else [])
+            argv = ["twin", "--scenario", opts.scenario, "--days", str(opts.days), "--seed", str(opts.seed),
+                    "--clock", opts.clock, "--speed", str(opts.speed), "--timeout", str(opts.timeout_s),
+                    "--absent-wait", str(opts.absent_wait_s), "--horizon-slots", str(horizon),
+                    "--building-index", str(i), "--wait-for", ",".join(wait_for),
+                    "--start-timeout", str(opts.start_timeout_s), "--summary", str(log_dir / f"summary-{b}.json")]
+            if not opts.sensor_noise:
+                argv.append("--no-sensor-noise")
+            if opts.forecast_error:
+                argv += ["--forecast-error", opts.forecast_error]
+            twins[b] = Proc("twin", b, argv + _zenoh_argv(ls, cn, opts.mode, opts.site, b), log_dir, opts.verbose)
+        others = list(procs)
+        procs.extend(twins.values())
+        log.info("run: %d processes, logs in %s", len(procs), log_dir)
+
+        # the twins run to the end by themselves
+        while any(p.poll() is None for p in twins.values()):
+            time.sleep(0.05)
+        twin_rc = {b: p.wait(5) for b, p in twins.items()}
+        workers = [p for p in others if p.role != "recorder"]
+        rcs = stop_processes(workers)
+        time.sleep(0.3)  # let their last diagnostics reach the recorder
+        rcs.update(stop_processes([p for p in others if p.role == "recorder"], timeout=60))
+        rcs.update({f"twin-{b}": rc for b, rc in twin_rc.items()})
+        result["exit_codes"] = rcs
+        complete = True
+        for b, p in twins.items():
+            path = log_dir / f"summary-{b}.json"
+            if twin_rc[b] != 0 or not path.exists():
+                complete = False
+                result["buildings"][b] = {"error": f"twin {b} exited with {twin_rc[b]}", "log": p.log_tail()}
+                continue
+            s = json.loads(path.read_text())
+            s.pop("latency_samples_ms", None)
+            s.pop("transport_samples_ms", None)
+            result["buildings"][b] = s
+            complete &= bool(s.get("complete"))
+        result["complete"] = complete
+        first = result["buildings"].get(buildings[0], {})
+        result["kpis"] = first.get("kpis", {})
+        t_loop0 = min((s.get("t_start_epoch", t_launch) for s in result["buildings"].values()
+                       if isinstance(s, dict)), default=t_launch)
+        result["timing"] = {"startup_s": t_loop0 - t_launch,
+                            "loop_s": max((s.get("loop_s", 0.0) for s in result["buildings"].values()), default=0.0),
+                            "total_s": time.time() - t_launch}
+        result["diagnostics"] = {k: {"counters": v.get("counters"), "dropped": v.get("dropped")}
+                                 for k, v in watcher.latest.items()}
+        failed = {k: rc for k, rc in rcs.items() if rc not in (0, None)}
+        if failed:
+            result["failed_processes"] = failed
+            result["logs"] = str(log_dir)
+            keep_logs = True
+        if not complete:
+            result["logs"] = str(log_dir)
+            keep_logs = True
+        return result
+    finally:
+        watcher.close()
+        leftover = [p for p in procs if p.poll() is None]
+        if leftover:
+            stop_processes(leftover, timeout=5)
+        session.close()
+        if not keep_logs:
+            shutil.rmtree(log_dir, ignore_errors=True)
+
+
+def format_run(result: dict) -> str:
+    from twin.kpi import format_kpi_table
+
+    lines = []
+    if result.get("note"):
+        lines.append(f"note: {result['note']}")
+    kpis = {b: s["kpis"] for b, s in result["buildings"].items() if isinstance(s, dict) and s.get("kpis")}
+    title = (f"cotwin run: scenario {result['scenario']}, controller {result['controller']}, estimator "
+             f"{result['estimator']}, {result['days']} day(s) from {result['dates'][0]}, seed {result['seed']}")
+    if kpis:
+        lines.append(format_kpi_table(kpis if len(kpis) > 1 else next(iter(kpis.values())), title))
+    else:
+        lines.append(title)
+    for b, s in result["buildings"].items():
+        if "error" in s:
+            lines.append(f"\n{b}: {s['error']}\n{s.get('log', '')}")
+            continue
+        lat = s.get("latency_ms", {})
+        fb = s.get("fallback_slots", [])
+        lat_txt = (f"command latency p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms"
+                   if lat.get("p50") is not None else "no commands")
+        lines.append(f"\n{b}: {s['slots']} slots, {len(fb)} on fallback, {lat_txt}")
+    t = result.get("timing", {})
+    if t:
+        lines.append(f"start-up {t['startup_s']:.1f} s, loop {t['loop_s']:.1f} s, total {t['total_s']:.1f} s")
+    if result.get("recording"):
+        lines.append(f"recording: {result['recording']}")
+    if result.get("logs"):
+        lines.append(f"logs: {result['logs']}")
+    if not result.get("complete"):
+        lines.append("the run did not complete")
+    return "\n".join(lines)

@@ -1,0 +1,327 @@
+"""``cotwin record``: every message on ``cotwin/**`` into one Rerun recording (``.rrd``), headless.
+
+Layout of the recording (entity paths mirror the keys; ``<b>`` is ``cotwin/<site>/<building>``):
+
+- ``<b>/<kind>/raw``: the exact JSON payload of every valid message, as a TextDocument (replay and
+  inspect rebuild the messages from these), on the ``sim_time`` (duration since the run's start) and
+  ``slot`` timelines; ``<b>/<kind>/rejected``: a TextLog line per payload that failed validation.
+- plotted signals: ``<b>/measurement/{zone_temperature_c, comfort_c, outdoor_temperature_c, soc,
+  price_rs_per_kwh, power_kw, fallback}``, ``<b>/estimate/{zone_temperature_c, zone_temperature_std_c,
+  disturbance_kw, soc}``, ``<b>/truth/{zone_temperature_c, soc}``, ``<b>/command/{flow_kg_s, battery_kw,
+  dg_kw}``, ``<b>/forecast/price_rs_per_kwh`` (bar chart over the horizon), ``<b>/diagnostics/<role>/<name>``
+  for scalar diagnostics and ``<b>/diagnostics/<role>/plan/<name>`` for predicted trajectories
+  (diagnostics keys ending ``_plan``; bar charts, or tensors for one row per slot).
+  ``power_kw`` holds the previous slot's means and is stamped at that slot's start.
+- ``<b>/config/raw`` (static): the twin's answer to the config query; ``<b>/alive/<role>``: liveliness.
+
+Series names and colours are logged once, statically, when an entity first appears. The default
+blueprint opens on the zone temperatures with their comfort band (measured, estimated, true side by
+side), then power flows, SOC and price, then the controller's diagnostics and plans.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import logging
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+import zenoh
+
+from .keys import SITE_BUILDING, Keys, parse_key
+from .messages import ConfigMsg, MessageError, decode
+from .session import NodeBase
+
+__all__ = ["run_recorder", "Recorder", "default_recording_path", "build_blueprint", "APPLICATION_ID"]
+
+log = logging.getLogger("cotwin.record")
+
+APPLICATION_ID = "cotwin"
+#: measurement power_kw series, in this order
+POWER_SERIES = ("pv_available_kw", "battery_kw", "dg_kw", "grid_import_kw", "grid_export_kw", "hvac_kw", "non_hvac_kw")
+_POWER_COLOURS = [(255, 190, 0), (40, 160, 40), (140, 80, 40), (200, 40, 40), (240, 120, 160), (30, 110, 220),
+                  (120, 120, 120)]
+_ZONE_COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
+                 (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)]
+
+
+def default_recording_path(stem: str = "cotwin") -> Path:
+    stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    return Path("recordings") / f"{stem}-{stamp}.rrd"
+
+
+def build_blueprint(prefixes: list[str], plans: dict[str, set[str]] | None = None) -> rrb.Blueprint:
+    """The default layout: one tab per building."""
+    tabs = []
+    for p in prefixes:
+        m, e, t, c = f"/{p}/measurement", f"/{p}/estimate", f"/{p}/truth", f"/{p}/command"
+        d = f"/{p}/diagnostics/controller"
+        band = f"{m}/comfort_c"
+        temps = rrb.Horizontal(
+            rrb.TimeSeriesView(name="zone temperature: measured [C]", contents=[f"{m}/zone_temperature_c", band]),
+            rrb.TimeSeriesView(name="estimated [C]", contents=[f"{e}/zone_temperature_c", band]),
+            rrb.TimeSeriesView(name="true [C]", contents=[f"{t}/zone_temperature_c", band]),
+        )
+        flows = rrb.Horizontal(
+            rrb.TimeSeriesView(name="power flows, slot means [kW]", contents=[f"{m}/power_kw"]),
+            rrb.TimeSeriesView(name="SOC [-]", contents=[f"{m}/soc", f"{e}/soc", f"{t}/soc"]),
+            rrb.TimeSeriesView(name="price [Rs/kWh]", contents=[f"{m}/price_rs_per_kwh"]),
+            rrb.TimeSeriesView(name="commands", contents=[f"{c}/battery_kw", f"{c}/dg_kw", f"{m}/fallback"]),
+        )
+        plan_views = [rrb.BarChartView(name=f"plan: {name}", origin=f"{d}/plan/{name}")
+                      for name in sorted((plans or {}).get(p, ()))]
+        bottom = rrb.Horizontal(
+            rrb.TimeSeriesView(name="controller diagnostics", origin=d, contents=[f"{d}/act_ms", f"{d}/*"]),
+            rrb.TimeSeriesView(name="airflow commands [kg/s]", contents=[f"{c}/flow_kg_s"]),
+            rrb.BarChartView(name="forecast price [Rs/kWh]", origin=f"/{p}/forecast/price_rs_per_kwh"),
+            *plan_views,
+        )
+        tabs.append(rrb.Vertical(temps, flows, bottom, row_shares=[3, 2, 2], name=p.split("/")[-1]))
+    if not tabs:
+        tabs = [rrb.TimeSeriesView(name="cotwin", origin="/cotwin")]
+    root = rrb.Tabs(*tabs) if len(tabs) > 1 else tabs[0]
+    return rrb.Blueprint(root, collapse_panels=False)
+
+
+class Recorder:
+    """Turns decoded messages into Rerun log calls (one recording stream)."""
+
+    def __init__(self, path: str | Path, serve: bool = False, grpc_port: int = 9876, recording_id: str | None = None):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id or f"cotwin-{time.time_ns()}")
+        sinks = [rr.FileSink(str(self.path))]
+        if serve:
+            server = rr.GrpcServerSink(port=grpc_port)
+            sinks.append(server)
+            log.info("record: live viewer stream at %s (rerun --connect %s)", server.uri, server.uri)
+        self.rec.set_sinks(*sinks)
+        self.styled: set[str] = set()
+        self.prefixes: list[str] = []
+        self.zone_names: dict[str, list[str]] = {}
+        self.plans: dict[str, set[str]] = {}
+        self.last_time: dict[str, tuple[int, float]] = {}
+        self.counts: dict[str, int] = {}
+        self.rejected: dict[str, int] = {}
+        self.lock = threading.Lock()
+        self.rec.send_blueprint(build_blueprint([]))
+
+    # -- bookkeeping
+    def _prefix(self, key: str) -> str | None:
+        info = parse_key(key)
+        if info is None:
+            return None
+        return f"cotwin/{info.site}/{info.building}"
+
+    def _new_building(self, prefix: str) -> None:
+        if prefix in self.prefixes or prefix.endswith(f"/{SITE_BUILDING}"):
+            return
+        self.prefixes.append(prefix)
+        self.rec.send_blueprint(build_blueprint(self.prefixes, self.plans))
+
+    def _zones(self, prefix: str, n: int) -> list[str]:
+        names = self.zone_names.get(prefix)
+        if names is None or len(names) != n:
+            names = [f"z{i + 1}" for i in range(n)]
+        return names
+
+    def _style(self, entity: str, names: list[str], colours=None, points: bool = False) -> None:
+        if entity in self.styled:
+            return
+        self.styled.add(entity)
+        colours = colours or [_ZONE_COLOURS[i % len(_ZONE_COLOURS)] for i in range(len(names))]
+        if points:
+            self.rec.log(entity, rr.SeriesPoints(colors=colours, names=names, marker_sizes=[2.0] * len(names)),
+                         static=True)
+        else:
+            self.rec.log(entity, rr.SeriesLines(colors=colours, names=names), static=True)
+
+    def _scalars(self, entity: str, values, names=None, colours=None, points: bool = False) -> None:
+        vals = [np.nan if v is None else float(v) for v in (values if isinstance(values, list) else [values])]
+        self._style(entity, names or [entity.rsplit("/", 1)[-1]], colours, points)
+        self.rec.log(entity, rr.Scalars(vals))
+
+    def _time(self, slot: int, sim_time_s: float) -> None:
+        self.rec.set_time("slot", sequence=int(slot))
+        self.rec.set_time("sim_time", duration=float(sim_time_s))
+
+    # -- entry points
+    def rejected_payload(self, key: str, payload: bytes, reason: str) -> None:
+        with self.lock:
+            self.rejected[key] = self.rejected.get(key, 0) + 1
+            prefix = self._prefix(key)
+            if prefix is not None and prefix in self.last_time:
+                self._time(*self.last_time[prefix])
+            text = payload[:200].decode("utf-8", errors="replace")
+            self.rec.log(f"{key}/rejected", rr.TextLog(f"{reason} | {text}", level="WARN"))
+
+    def liveliness(self, key: str, alive: bool) -> None:
+        with self.lock:
+            prefix = self._prefix(key)
+            if prefix is not None and prefix in self.last_time:
+                self._time(*self.last_time[prefix])
+            self.rec.log(key, rr.TextLog("alive" if alive else "gone", level="INFO" if alive else "WARN"))
+
+    def config(self, prefix: str, payload: bytes, cfg: ConfigMsg) -> None:
+        with self.lock:
+            self.zone_names[prefix] = list(cfg.zone_names)
+            self.rec.log(f"{prefix}/config/raw", rr.TextDocument(payload.decode(), media_type="application/json"),
+                         static=True)
+
+    def message(self, key: str, payload: bytes, msg) -> None:
+        with self.lock:
+            self._message(key, payload, msg)
+
+    def _message(self, key: str, payload: bytes, msg) -> None:
+        info = parse_key(key)
+        prefix = f"cotwin/{info.site}/{info.building}"
+        self._new_building(prefix)
+        self.counts[key] = self.counts.get(key, 0) + 1
+        self.last_time[prefix] = (msg.slot, msg.sim_time_s)
+        self._time(msg.slot, msg.sim_time_s)
+        self.rec.log(f"{key}/raw", rr.TextDocument(payload.decode(), media_type="application/json"))
+        kind = info.kind
+        base = key
+        if kind == "measurement":
+            zones = self._zones(prefix, len(msg.zone_temperature_c))
+            self._scalars(f"{base}/zone_temperature_c", msg.zone_temperature_c, zones, points=True)
+            self._scalars(f"{base}/comfort_c", [msg.comfort_lower_c, msg.comfort_upper_c],
+                          ["comfort lower", "comfort upper"], [(90, 90, 90), (90, 90, 90)])
+            self._scalars(f"{base}/outdoor_temperature_c", msg.outdoor_temperature_c)
+            self._scalars(f"{base}/soc", msg.soc, ["soc measured"])
+            self._scalars(f"{base}/price_rs_per_kwh", msg.price_rs_per_kwh, ["price"])
+            self._scalars(f"{base}/fallback", 1.0 if msg.fallback else 0.0, ["fallback"], [(200, 0, 0)])
+            if msg.last_slot is not None:
+                ls = msg.last_slot
+                self.rec.set_time("sim_time", duration=max(msg.sim_time_s - msg.slot_s, 0.0))
+                self.rec.set_time("slot", sequence=max(msg.slot - 1, 0))
+                self._scalars(f"{base}/power_kw", [getattr(ls, n) for n in POWER_SERIES], list(POWER_SERIES),
+                              _POWER_COLOURS)
+                self._time(msg.slot, msg.sim_time_s)
+        elif kind == "estimate":
+            zones = self._zones(prefix, len(msg.zone_temperature_c))
+            self._scalars(f"{base}/zone_temperature_c", msg.zone_temperature_c, zones)
+            n = len(zones)
+            std = [float(np.sqrt(max(msg.covariance[i][i], 0.0))) for i in range(min(n, len(msg.covariance)))]
+            self._scalars(f"{base}/zone_temperature_std_c", std, zones)
+            self._scalars(f"{base}/disturbance_kw", msg.disturbance_kw, zones)
+            self._scalars(f"{base}/soc", msg.soc, ["soc estimated"], [(0, 150, 0)])
+        elif kind == "truth":
+            zones = self._zones(prefix, len(msg.zone_temperature_c))
+            self._scalars(f"{base}/zone_temperature_c", msg.zone_temperature_c, zones)
+            self._scalars(f"{base}/soc", msg.soc, ["soc true"], [(0, 0, 0)])
+        elif kind == "command":
+            zones = self._zones(prefix, len(msg.flow_kg_s))
+            self._scalars(f"{base}/flow_kg_s", msg.flow_kg_s, zones)
+            self._scalars(f"{base}/battery_kw", msg.battery_kw, ["battery command"], [(40, 160, 40)])
+            self._scalars(f"{base}/dg_kw", msg.dg_kw, ["generator command"], [(140, 80, 40)])
+        elif kind == "forecast":
+            self.rec.log(f"{base}/price_rs_per_kwh", rr.BarChart(np.asarray(msg.price_rs_per_kwh, float)))
+        elif kind == "diagnostics":
+            self._diagnostics(prefix, base, msg.data)
+
+    def _diagnostics(self, prefix: str, base: str, data: dict) -> None:
+        flat = {k: v for k, v in data.items() if k != "diagnostics"}
+        inner = data.get("diagnostics")
+        if isinstance(inner, dict):
+            flat.update(inner)
+        new_plan = False
+        for name, v in flat.items():
+            if isinstance(v, bool):
+                v = float(v)
+            if isinstance(v, (int, float)):
+                self._scalars(f"{base}/{name}", v)
+            elif name.endswith("_plan") and isinstance(v, list) and v:
+                arr = np.asarray([[np.nan if x is None else x for x in row] if isinstance(row, list)
+                                  else (np.nan if row is None else row) for row in v], float)
+                if arr.ndim == 1:
+                    self.rec.log(f"{base}/plan/{name}", rr.BarChart(arr))
+                elif arr.ndim == 2:
+                    self.rec.log(f"{base}/plan/{name}", rr.Tensor(arr, dim_names=["slot ahead", "series"]))
+                plans = self.plans.setdefault(prefix, set())
+                if name not in plans:
+                    plans.add(name)
+                    new_plan = True
+        if new_plan:
+            self.rec.send_blueprint(build_blueprint(self.prefixes, self.plans))
+
+    def close(self) -> None:
+        with self.lock:
+            self.rec.flush(blocking=True) if _flush_takes_blocking() else self.rec.flush()
+            self.rec.disconnect()
+
+
+def _flush_takes_blocking() -> bool:
+    import inspect
+
+    try:
+        return "blocking" in inspect.signature(rr.RecordingStream.flush).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", serve: bool = False, listen=(),
+                 connect=(), mode: str = "peer", config_timeout_s: float = 5.0) -> dict:
+    """Record ``cotwin/<site>/**`` until SIGINT/SIGTERM; returns counts and the path."""
+    path = Path(path) if path else default_recording_path()
+    if path.suffix != ".rrd":
+        raise ValueError(f"a recording path must end in .rrd, got {str(path)!r}")
+    recorder = Recorder(path, serve=serve)
+    node = NodeBase("recorder", site, SITE_BUILDING, list(listen), list(connect), mode, inbox_size=100_000)
+    node.stop.install()
+    asked: set[str] = set()
+
+    def ask_config(prefix: str) -> None:
+        info = parse_key(f"{prefix}/config")
+        keys = Keys(info.site, info.building)
+        try:
+            for reply in node.session.get(keys.config, timeout=config_timeout_s):
+                if reply.ok is None:
+                    continue
+                payload = reply.ok.payload.to_bytes()
+                try:
+                    cfg = decode(payload, kind="config", site=info.site, building=info.building)
+                except MessageError as e:
+                    node.counters.reject(f"{prefix}/config", str(e), node.role)
+                    recorder.rejected_payload(keys.config, payload, str(e))
+                    continue
+                recorder.config(prefix, payload, cfg)
+                return
+        except Exception as e:  # noqa: BLE001 - a config we cannot get is logged, not fatal
+            log.warning("record: no config from %s: %s", keys.config, e)
+        asked.discard(prefix)  # try again when the building shows up next
+
+    with node:
+        node.subscribe(f"cotwin/{site}/**")
+        def on_token(sample) -> None:
+            recorder.liveliness(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+        live = node.session.liveliness().declare_subscriber(f"cotwin/{site}/**", on_token, history=True)
+        t0 = time.perf_counter()
+        while not node.stop or len(node.inbox):
+            item = node.inbox.get(0.2)
+            if item is None:
+                continue
+            info = parse_key(item.key)
+            if info is None or info.kind in ("alive", "config"):
+                continue
+            prefix = f"cotwin/{info.site}/{info.building}"
+            msg = node.decode(item)
+            if msg is None:
+                recorder.rejected_payload(item.key, item.payload, node.counters.last_error.get(info.label, "invalid"))
+                continue
+            recorder.message(item.key, item.payload, msg)
+            if info.kind != "diagnostics" and prefix not in asked:
+                asked.add(prefix)
+                threading.Thread(target=ask_config, args=(prefix,), daemon=True).start()
+        live.undeclare()
+        recorder.close()
+    total = sum(recorder.counts.values())
+    log.info("record: %d messages in %.1f s into %s", total, time.perf_counter() - t0, path)
+    return {"path": str(path), "messages": total, "counts": dict(recorder.counts), "rejected": dict(recorder.rejected),
+            "dropped": node.inbox.dropped}
+

@@ -1,0 +1,345 @@
+"""What every cotwin process shares: the Zenoh configuration, a bounded inbox fed by Zenoh callbacks,
+liveliness bookkeeping, rejection counters, clean shutdown on SIGINT/SIGTERM, and the command-line
+fragment for endpoints.
+
+Zenoh runs user callbacks on its own threads; a callback here only copies the payload into an
+:class:`Inbox` (a bounded deque) and returns, so a slow process drops its oldest messages (and counts
+them) instead of blocking the network.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import signal
+import socket
+import threading
+import time
+from dataclasses import dataclass, field
+
+import zenoh
+
+from .keys import SITE_BUILDING, Keys, check_id, parse_key
+from .messages import Diagnostics, Message, MessageError, decode, encode, jsonable
+
+__all__ = ["zenoh_config", "free_port", "loopback_endpoint", "Inbox", "Received", "Counters", "Liveliness",
+           "StopFlag", "add_zenoh_args", "zenoh_options", "NodeBase", "DEFAULT_SITE", "DEFAULT_BUILDING"]
+
+log = logging.getLogger("cotwin.bridge")
+
+DEFAULT_SITE = "kolkata"
+DEFAULT_BUILDING = "b1"
+
+
+def zenoh_config(listen: list[str] | None = None, connect: list[str] | None = None, mode: str = "peer",
+                 multicast: bool = False) -> zenoh.Config:
+    """A Zenoh configuration: peer mode, multicast scouting off, explicit endpoints.
+
+    ``mode`` may be ``client`` to go through a Zenoh router (then ``connect`` names the router).
+    """
+    if mode not in ("peer", "client"):
+        raise ValueError(f"zenoh mode must be 'peer' or 'client', got {mode!r}")
+    for ep in (listen or []) + (connect or []):
+        if "/" not in ep:
+            raise ValueError(f"a Zenoh endpoint looks like tcp/127.0.0.1:7447, got {ep!r}")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
+    # with explicit endpoints there is nothing to scout: do not wait the default 500 ms in open(); links
+    # come up in the background and the processes wait for each other's liveliness tokens instead
+    conf.insert_json5("scouting/delay", "0")
+    if mode == "peer":
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen or [])))
+    conf.insert_json5("connect/endpoints", json.dumps(list(connect or [])))
+    return conf
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def loopback_endpoint(port: int | None = None) -> str:
+    return f"tcp/127.0.0.1:{port or free_port()}"
+
+
+@dataclass
+class Received:
+    key: str
+    payload: bytes
+    t_wall: float  # time.perf_counter() at arrival
+
+
+class Inbox:
+    """A bounded queue written by Zenoh callbacks; when full, the oldest item is dropped and counted."""
+
+    def __init__(self, maxlen: int = 10_000):
+        self._q: collections.deque[Received] = collections.deque()
+        self._maxlen = maxlen
+        self._cv = threading.Condition()
+        self.dropped = 0
+
+    def callback(self, sample: zenoh.Sample) -> None:
+        item = Received(str(sample.key_expr), sample.payload.to_bytes(), time.perf_counter())
+        self.push(item)
+
+    def push(self, item) -> None:
+        with self._cv:
+            if len(self._q) >= self._maxlen:
+                self._q.popleft()
+                self.dropped += 1
+            self._q.append(item)
+            self._cv.notify()
+
+    def get(self, timeout: float | None) -> Received | None:
+        """The next item, or None after ``timeout`` seconds (None waits forever)."""
+        with self._cv:
+            if not self._q:
+                self._cv.wait(timeout)
+            return self._q.popleft() if self._q else None
+
+    def wake(self) -> None:
+        with self._cv:
+            self._cv.notify_all()
+
+    def __len__(self) -> int:
+        return len(self._q)
+
+
+class Counters:
+    """Per-key counts of received, rejected and ignored messages, with the last rejection reason."""
+
+    def __init__(self):
+        self.received: collections.Counter = collections.Counter()
+        self.rejected: collections.Counter = collections.Counter()
+        self.ignored: collections.Counter = collections.Counter()
+        self.last_error: dict[str, str] = {}
+        self._logged: collections.Counter = collections.Counter()
+
+    def reject(self, label: str, reason: str, role: str) -> None:
+        self.rejected[label] += 1
+        self.last_error[label] = reason
+        n = self.rejected[label]
+        # one line per rejection, thinned out after the first few so that a flood cannot fill the log
+        if n <= 5 or n & (n - 1) == 0:
+            log.warning("%s: rejected a message on %s (%d so far): %s", role, label, n, reason)
+
+    def as_dict(self) -> dict:
+        return {"received": dict(self.received), "rejected": dict(self.rejected), "ignored": dict(self.ignored),
+                "last_error": dict(self.last_error)}
+
+
+class Liveliness:
+    """The set of liveliness tokens alive under a key expression, kept by a liveliness subscriber."""
+
+    def __init__(self, session: zenoh.Session, keyexpr: str, on_change=None):
+        self._alive: set[str] = set()
+        self._lock = threading.Lock()
+        self._on_change = on_change
+        self._sub = session.liveliness().declare_subscriber(keyexpr, self._cb, history=True)
+
+    def _cb(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(key)
+            else:
+                self._alive.discard(key)
+        if self._on_change is not None:
+            self._on_change(key, sample.kind == zenoh.SampleKind.PUT)
+
+    def alive(self) -> set[str]:
+        with self._lock:
+            return set(self._alive)
+
+    def has_role(self, site: str, building: str, role: str) -> bool:
+        """Whether a ``role`` token is alive for ``building`` (or for the whole site)."""
+        want = {f"cotwin/{site}/{building}/alive/{role}", f"cotwin/{site}/{SITE_BUILDING}/alive/{role}"}
+        return bool(self.alive() & want)
+
+    def undeclare(self) -> None:
+        try:
+            self._sub.undeclare()
+        except Exception:  # noqa: BLE001 - shutting down
+            pass
+
+
+class StopFlag:
+    """Set by SIGINT or SIGTERM; wakes the inboxes registered with it."""
+
+    def __init__(self):
+        self._event = threading.Event()
+        self._inboxes: list[Inbox] = []
+
+    def install(self) -> StopFlag:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, self._handler)
+        return self
+
+    def _handler(self, signum, frame) -> None:
+        log.info("signal %s: stopping", signal.Signals(signum).name)
+        self.set()
+
+    def set(self) -> None:
+        self._event.set()
+        for box in self._inboxes:
+            box.wake()
+
+    def watch(self, inbox: Inbox) -> None:
+        self._inboxes.append(inbox)
+
+    def __bool__(self) -> bool:
+        return self._event.is_set()
+
+    def wait(self, timeout: float) -> bool:
+        return self._event.wait(timeout)
+
+
+# ---------------------------------------------------------------------------------------------
+def add_zenoh_args(p, *, building: bool = True) -> None:
+    """The endpoint and identity options every process takes (defined once)."""
+    g = p.add_argument_group("zenoh")
+    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint of a peer or router to connect to (repeatable)")
+    g.add_argument("--mode", choices=["peer", "client"], default="peer",
+                   help="peer (default, peer-to-peer) or client (through a Zenoh router given by --connect)")
+    g.add_argument("--site", default=DEFAULT_SITE, help=f"site id (default {DEFAULT_SITE})")
+    if building:
+        g.add_argument("--building", default=DEFAULT_BUILDING, help=f"building id (default {DEFAULT_BUILDING})")
+
+
+def zenoh_options(args) -> dict:
+    return dict(listen=list(args.listen), connect=list(args.connect), mode=args.mode)
+
+
+@dataclass
+class NodeBase:
+    """A process's Zenoh session, its liveliness token, its inbox and counters.
+
+    Use as a context manager: the session opens on enter; on exit the token is undeclared, a last
+    diagnostics message is published and the session closes.
+    """
+
+    role: str
+    site: str
+    building: str
+    listen: list[str] = field(default_factory=list)
+    connect: list[str] = field(default_factory=list)
+    mode: str = "peer"
+    inbox_size: int = 10_000
+
+    def __post_init__(self) -> None:
+        check_id(self.role, "role")
+        self.keys = Keys(self.site, self.building)
+        self.inbox = Inbox(self.inbox_size)
+        self.counters = Counters()
+        self.stop = StopFlag()
+        self.stop.watch(self.inbox)
+        self.session: zenoh.Session | None = None
+        self._token = None
+        self._subs: list = []
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self.peers: Liveliness | None = None
+        self.n_zones: int | None = None
+        self.extra_diagnostics: dict = {}
+        self.last_header: dict | None = None
+
+    # -- lifecycle
+    def __enter__(self) -> NodeBase:
+        conf = zenoh_config(self.listen, self.connect, self.mode)
+        self.session = zenoh.open(conf)
+        self._token = self.session.liveliness().declare_token(self.keys.alive(self.role))
+        self.peers = Liveliness(self.session, f"cotwin/{self.site}/*/alive/*", self._on_liveliness)
+        log.info("%s: session %s open (listen %s, connect %s)", self.role, self.session.info.zid(), self.listen,
+                 self.connect)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        try:
+            self.publish_diagnostics(final=True)
+        except Exception as e:  # noqa: BLE001 - best effort on the way out
+            log.debug("%s: last diagnostics not sent: %s", self.role, e)
+        for sub in self._subs:
+            try:
+                sub.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+        if self.peers is not None:
+            self.peers.undeclare()
+        if self._token is not None:
+            try:
+                self._token.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+        for pub in self._pubs.values():
+            try:
+                pub.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+        log.info("%s: closed", self.role)
+
+    def _on_liveliness(self, key: str, alive: bool) -> None:
+        log.info("%s: %s %s", self.role, key, "alive" if alive else "gone")
+        self.inbox.wake()
+
+    # -- traffic
+    def subscribe(self, keyexpr: str) -> None:
+        self._subs.append(self.session.declare_subscriber(keyexpr, self.inbox.callback))
+
+    def put(self, key: str, msg: Message | bytes) -> None:
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self._pubs[key] = self.session.declare_publisher(key)
+        pub.put(msg if isinstance(msg, bytes) else encode(msg))
+
+    def decode(self, item: Received, kind: str | None = None):
+        """Decode a received payload for this building; on failure count, log and return None."""
+        info = parse_key(item.key)
+        label = info.label if info else item.key
+        self.counters.received[label] += 1
+        want = kind or (info.kind if info else None)
+        try:
+            return decode(item.payload, kind=want, n_zones=self.n_zones,
+                          site=info.site if info else self.site,
+                          building=info.building if info else self.building)
+        except MessageError as e:
+            self.counters.reject(label, str(e), self.role)
+            return None
+
+    def alive(self, role: str, building: str | None = None) -> bool:
+        return self.peers is not None and self.peers.has_role(self.site, building or self.building, role)
+
+    def wait_for(self, roles: list[str], timeout: float, buildings: list[str] | None = None) -> list[str]:
+        """Wait until every role's token is alive (for each building); returns the roles still missing."""
+        deadline = time.monotonic() + timeout
+        blds = buildings or [self.building]
+        while True:
+            missing = [r for r in roles for b in blds if not self.alive(r, b)]
+            if not missing or self.stop or time.monotonic() > deadline:
+                return sorted(set(missing))
+            time.sleep(0.02)
+
+    def diagnostics_message(self, header: dict, data: dict) -> Diagnostics:
+        return Diagnostics(**header, role=self.role, data=jsonable(data))
+
+    def diagnostics_data(self) -> dict:
+        return {"counters": self.counters.as_dict(), "dropped": self.inbox.dropped, **self.extra_diagnostics}
+
+    def publish_diagnostics(self, header: dict | None = None, final: bool = False, **data) -> None:
+        if self.session is None or (header is None and self.last_header is None):
+            return
+        hdr = header or self.last_header
+        body = self.diagnostics_data()
+        body.update(data)
+        if final:
+            body["final"] = True
+        self.put(self.keys.diagnostics(self.role), self.diagnostics_message(hdr, body))

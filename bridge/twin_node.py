@@ -1,0 +1,391 @@
+"""``cotwin twin``: the plant as a Zenoh process.
+
+Each slot k the twin publishes, in this order, the forecast, the ground truth and the (noisy) measurement
+of slot k, then waits for the command of slot k and steps the plant with it:
+
+- **lockstep** clock: it waits up to ``timeout_s`` for a valid command of slot k;
+- **realtime** clock: slot k lasts ``slot_s / speed`` seconds of wall time; a command must arrive
+  within the slot (and within ``timeout_s``); the next measurement goes out when the slot's time is up.
+
+When no valid command arrives in time -- or at once, after ``absent_wait_s``, when the controller's
+liveliness token is gone -- the slot runs on the local fallback (a thermostat on the measured
+temperatures, battery held, generator on only while islanded: :meth:`Controller.safe_setpoints`) and
+the next measurement says ``fallback: true``. The first valid command in time hands control back.
+
+After the last slot it publishes a closing measurement (``final: true``) with the meters of the last
+slot, and writes its summary (KPIs of its own trajectory, counters, latencies) if asked to.
+The plant runs through :class:`twin.sim.Simulator`, the same object ``cotwin simulate`` uses.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from controllers.rule import RuleBasedController
+from twin.forecast import Forecaster
+from twin.interface import Observation
+from twin.kpi import compute_kpis
+from twin.params import dataclass_to_dict
+from twin.scenario import Scenario, SensorSpec, load_scenario
+from twin.sim import Simulator, run_dates
+from twin.world import World
+
+from .convert import ReadingFiller, forecast_to_msg, observation_from, setpoints_from
+from .messages import ConfigMsg, LastSlot, Measurement, Truth, encode, header_for, jsonable
+from .session import NodeBase
+
+__all__ = ["TwinOptions", "run_twin", "SensorModel", "config_message", "scenario_from_config"]
+
+log = logging.getLogger("cotwin.twin")
+
+CLOCKS = ("lockstep", "realtime")
+
+#: LastSlot power readings that get the power meter's noise (non-negative ones are clipped at 0)
+_NOISY_POWERS = ("pv_available_kw", "pv_used_kw", "battery_kw", "dg_kw", "grid_import_kw", "grid_export_kw",
+                 "hvac_kw", "non_hvac_kw")
+_SIGNED = ("battery_kw",)
+_EXACT_METERS = ("pv_curtailed_kw", "battery_charge_kw", "battery_discharge_kw", "battery_loss_kw", "dg_fuel_l",
+                 "unserved_kw", "price_rs_per_kwh", "sell_price_rs_per_kwh", "import_cost_rs", "export_revenue_rs",
+                 "fuel_cost_rs", "cost_rs")
+
+
+@dataclass
+class TwinOptions:
+    scenario: str | Scenario = "kolkata-summer"
+    days: int = 1
+    seed: int = 0
+    clock: str = "lockstep"
+    speed: float = 1.0
+    """Realtime clock: simulated seconds per wall second. [-]"""
+    timeout_s: float = 10.0
+    """Longest wait for the command of a slot. [s]"""
+    absent_wait_s: float = 0.2
+    """Wait for a command while the controller's token is gone (a new one may be starting). [s]"""
+    horizon: int = 48
+    """Forecast horizon published each slot (the controller's). [slots]"""
+    forecast_error: str | None = None
+    sensor_noise: bool = True
+    """Apply the scenario's sensor errors (noise, dropouts, stuck sensors)."""
+    building_index: int = 0
+    """Index of this building in a fleet: offsets the sensor seed. [-]"""
+    wait_for: list[str] = field(default_factory=list)
+    """Roles whose liveliness must be present before slot 0 (e.g. controller, estimator, recorder)."""
+    start_timeout_s: float = 60.0
+    summary: str | None = None
+    """Write the summary JSON (KPIs, counters, latencies) here at the end."""
+    trajectory: str | None = None
+    """Write the trajectory (.csv or .parquet) here at the end."""
+    linger_s: float = 0.3
+    """Keep the session open this long after the closing measurement (so that it is delivered). [s]"""
+
+    def __post_init__(self) -> None:
+        if self.clock not in CLOCKS:
+            raise ValueError(f"clock must be one of {CLOCKS}, got {self.clock!r}")
+        if not (self.speed > 0 and math.isfinite(self.speed)):
+            raise ValueError(f"speed must be > 0, got {self.speed!r}")
+        if not self.timeout_s > 0:
+            raise ValueError(f"timeout must be > 0 s, got {self.timeout_s!r}")
+        if self.horizon < 1:
+            raise ValueError(f"horizon must be >= 1 slot, got {self.horizon!r}")
+
+
+class SensorModel:
+    """The live twin's sensors: Gaussian noise, dropouts and stuck temperature sensors, seeded.
+
+    Draws the same random numbers every slot whatever is switched on, so that one error source does
+    not change the others' realisation.
+    """
+
+    def __init__(self, spec: SensorSpec, n_zones: int, building_index: int = 0, enabled: bool = True):
+        self.spec = spec
+        self.n = n_zones
+        self.enabled = enabled
+        self.rng = np.random.default_rng([int(spec.seed), int(building_index)])
+        self.stuck = [z - 1 for z in spec.stuck_zones]
+        self.stuck_value: dict[int, float] = {}
+
+    def zone_temperatures(self, index: int, true_c: np.ndarray) -> list:
+        s = self.spec
+        noise = self.rng.standard_normal(self.n)
+        drop = self.rng.random(self.n) < s.dropout_probability
+        if not self.enabled:
+            return [float(x) for x in true_c]
+        t = np.asarray(true_c, float) + (noise * s.temperature_noise_c if s.temperature_noise_c > 0 else 0.0)
+        out: list = [None if d else float(x) for x, d in zip(t, drop, strict=True)]
+        if index >= s.stuck_from_slot:
+            for z in self.stuck:
+                if z not in self.stuck_value:
+                    self.stuck_value[z] = float(t[z])
+                out[z] = self.stuck_value[z]
+        return out
+
+    def scalar(self, value: float, sigma: float, lo: float | None = None, hi: float | None = None) -> float:
+        e = self.rng.standard_normal()
+        if not self.enabled or sigma <= 0:
+            return float(value)
+        return float(np.clip(value + e * sigma, lo if lo is not None else -np.inf, hi if hi is not None else np.inf))
+
+
+def config_message(sc: Scenario, header: dict, dates, horizon: int, clock: str) -> ConfigMsg:
+    return ConfigMsg(**header, scenario=sc.name, scenario_source=sc.source, zone_names=list(sc.zone_names),
+                     dates=[d.isoformat() for d in dates], horizon=int(horizon), raw=jsonable(sc.raw),
+                     plant=jsonable(dataclass_to_dict(sc.params)), clock=clock)
+
+
+def scenario_from_config(cfg: ConfigMsg) -> Scenario:
+    """Rebuild the twin's scenario from its config answer (the raw TOML tables)."""
+    from twin.scenario import scenario_from_dict
+
+    if not cfg.raw:
+        raise ValueError(f"the config of {cfg.building!r} carries no scenario tables; pass --scenario")
+    return scenario_from_dict(cfg.raw, name=cfg.scenario, source=cfg.scenario_source)
+
+
+class _Twin:
+    def __init__(self, opts: TwinOptions, node: NodeBase):
+        self.opts = opts
+        self.node = node
+        sc = opts.scenario if isinstance(opts.scenario, Scenario) else load_scenario(opts.scenario)
+        self.scenario = sc
+        self.dates = run_dates(sc, opts.days)
+        world = World(sc)
+        self.sim = Simulator(sc, self.dates, world=world,
+                             forecaster=Forecaster(world, error=opts.forecast_error, seed=None),
+                             meta=dict(controller="zenoh", seed=opts.seed, building=node.building))
+        self.sensors = SensorModel(sc.sensors, sc.n_zones, opts.building_index, opts.sensor_noise)
+        self.fallback_ctrl = RuleBasedController()
+        self.fallback_ctrl.reset(sc, opts.seed)
+        self.filler = ReadingFiller(sc.n_zones, sc.comfort.setpoint_c, sc.initial.soc)
+        node.n_zones = sc.n_zones
+        self.latency_ms: list[float] = []
+        self.transport_ms: list[float] = []
+        self.loop_ms: list[float] = []
+        self.fallback_slots: list[int] = []
+        self.stale_commands = 0
+        self.published = {"measurement": 0, "forecast": 0, "truth": 0}
+
+    def header(self, index: int) -> dict:
+        spd = self.sim.slots_per_day
+        if index < self.sim.total_slots:
+            date, k = self.dates[index // spd], index % spd
+        else:  # the closing measurement: 00:00 after the last date
+            import datetime as dt
+
+            date, k = self.dates[-1] + dt.timedelta(days=1), 0
+        return header_for(self.node.site, self.node.building, date, k, index, self.sim.params.slot_s, self.dates[0])
+
+    # -- what goes out
+    def last_slot(self, fallback: bool) -> LastSlot | None:
+        res = self.sim.last
+        if res is None:
+            return None
+        row = self.sim.recorder.rows[-1]
+        s, sens = self.scenario.sensors, self.sensors
+        vals = {}
+        for name in _NOISY_POWERS:
+            v = float(getattr(res, name)[0])
+            vals[name] = sens.scalar(v, s.power_noise_kw, lo=None if name in _SIGNED else 0.0)
+        for name in _EXACT_METERS:
+            vals[name] = float(getattr(res, name)[0])
+        return LastSlot(flow_kg_s=[float(x) for x in res.flow_kg_s[0]], fallback=fallback,
+                        outdoor_temperature_c=sens.scalar(row["outdoor_c"], s.outdoor_noise_c),
+                        ghi_w_m2=float(row["ghi_w_m2"]), comfort_lower_c=float(row["comfort_lower_c"]),
+                        comfort_upper_c=float(row["comfort_upper_c"]), **vals)
+
+    def measurement(self, index: int, obs: Observation | None, fallback: bool) -> Measurement:
+        """Readings at the start of slot ``index`` (obs None: the closing measurement after the last slot)."""
+        s = self.scenario.sensors
+        st = self.sim.state
+        temps = self.sensors.zone_temperatures(index, st.zone_temperature_c[0])
+        if obs is None:
+            row = self.sim.recorder.rows[-1]
+            ctx = dict(outdoor=float(self.sim.world.day(self.dates[-1]).outdoor_c[-1]),
+                       price=row["price_rs_per_kwh"], sell=row["sell_price_rs_per_kwh"],
+                       grid=bool(row["grid_available"]), lo=row["comfort_lower_c"], hi=row["comfort_upper_c"],
+                       occupied=bool(row["occupied"]))
+        else:
+            ctx = dict(outdoor=obs.outdoor_temperature_c, price=obs.price_rs_per_kwh, sell=obs.sell_price_rs_per_kwh,
+                       grid=obs.grid_available, lo=obs.comfort_lower_c, hi=obs.comfort_upper_c, occupied=obs.occupied)
+        outdoor = self.sensors.scalar(ctx["outdoor"], s.outdoor_noise_c)
+        soc = self.sensors.scalar(float(st.soc[0]), s.soc_noise, 0.0, 1.0)
+        return Measurement(**self.header(index), zone_temperature_c=temps, outdoor_temperature_c=outdoor, soc=soc,
+                           dg_power_kw=float(st.dg_power_kw[0]), price_rs_per_kwh=float(ctx["price"]),
+                           sell_price_rs_per_kwh=float(ctx["sell"]), grid_available=bool(ctx["grid"]),
+                           comfort_lower_c=float(ctx["lo"]), comfort_upper_c=float(ctx["hi"]),
+                           occupied=bool(ctx["occupied"]), fallback=fallback, final=obs is None,
+                           last_slot=self.last_slot(fallback))
+
+    def truth(self, index: int, obs_outdoor: float) -> Truth:
+        st = self.sim.state
+        last = None
+        if self.sim.recorder.rows:
+            last = jsonable(self.sim.recorder.rows[-1])
+        return Truth(**self.header(index), zone_temperature_c=[float(x) for x in st.zone_temperature_c[0]],
+                     soc=float(st.soc[0]), dg_power_kw=float(st.dg_power_kw[0]),
+                     outdoor_temperature_c=float(obs_outdoor), last_slot=last)
+
+    def publish_slot(self, index: int, obs: Observation | None, fallback: bool):
+        node, keys = self.node, self.node.keys
+        if obs is not None:
+            fc = self.sim.forecast(self.opts.horizon)
+            node.put(keys.forecast, forecast_to_msg(fc, self.header(index)))
+            self.published["forecast"] += 1
+        outdoor = obs.outdoor_temperature_c if obs is not None else float(
+            self.sim.world.day(self.dates[-1]).outdoor_c[-1])
+        node.put(keys.truth, self.truth(index, outdoor))
+        self.published["truth"] += 1
+        meas = self.measurement(index, obs, fallback)
+        node.put(keys.measurement, meas)
+        self.published["measurement"] += 1
+        node.last_header = self.header(index)
+        return meas
+
+    # -- what comes in
+    def wait_command(self, index: int, t_pub: float, slot_end: float | None):
+        """The first valid command of slot ``index`` before the deadline, or None."""
+        opts, node = self.opts, self.node
+        deadline = t_pub + opts.timeout_s
+        if slot_end is not None:
+            deadline = min(deadline, slot_end)
+        while not node.stop:
+            now = time.perf_counter()
+            limit = deadline if node.alive("controller") else min(deadline, t_pub + opts.absent_wait_s)
+            if now >= limit:
+                return None, None
+            item = node.inbox.get(limit - now)
+            if item is None:
+                continue
+            msg = node.decode(item, "command")
+            if msg is None:
+                continue
+            if msg.slot != index:
+                self.stale_commands += 1
+                node.counters.ignored["command"] += 1
+                continue
+            return msg, item.t_wall
+        return None, None
+
+    def drain_commands(self) -> None:
+        """Take any commands that arrived after their slot out of the inbox (counted as stale)."""
+        while len(self.node.inbox):
+            item = self.node.inbox.get(0)
+            if item is not None and self.node.decode(item, "command") is not None:
+                self.stale_commands += 1
+                self.node.counters.ignored["command"] += 1
+
+    def run(self) -> dict:
+        opts, node, sim = self.opts, self.node, self.sim
+        keys = node.keys
+        node.subscribe(keys.command)
+        cfg = encode(config_message(self.scenario, self.header(0), self.dates, opts.horizon, opts.clock))
+
+        def answer(query):
+            try:
+                query.reply(keys.config, cfg)
+            except Exception as e:  # noqa: BLE001 - a failed reply must not hurt the twin
+                log.warning("twin: config reply failed: %s", e)
+
+        queryable = node.session.declare_queryable(keys.config, answer)
+        node.extra_diagnostics = {"fallback_slots": 0, "stale_commands": 0}
+        if opts.wait_for:
+            missing = node.wait_for(opts.wait_for, opts.start_timeout_s)
+            if missing:
+                log.warning("twin: starting without %s (not alive after %.0f s)", ", ".join(missing),
+                            opts.start_timeout_s)
+        log.info("twin %s: %d slots from %s, clock %s", node.building, sim.total_slots, self.dates[0], opts.clock)
+        period = sim.params.slot_s / opts.speed if opts.clock == "realtime" else None
+        t_start = time.perf_counter()
+        self.t_start_epoch = time.time()
+        fallback = False
+        while not sim.done and not node.stop:
+            t0 = time.perf_counter()
+            index = sim.index
+            obs = sim.observe()
+            meas = self.publish_slot(index, obs, fallback)
+            t_pub = time.perf_counter()
+            slot_end = t_start + (index + 1) * period if period else None
+            cmd, t_cmd = self.wait_command(index, t_pub, slot_end)
+            if cmd is not None:
+                sp = setpoints_from(cmd)
+                if fallback:
+                    log.info("twin %s: slot %d: commands are back, controller in charge", node.building, index)
+                fallback = False
+                lat = (t_cmd - t_pub) * 1e3
+                self.latency_ms.append(lat)
+                if cmd.act_ms is not None:
+                    self.transport_ms.append(max(lat - cmd.act_ms, 0.0))
+            else:
+                if not fallback:
+                    log.warning("twin %s: slot %d: no valid command in time (controller %s): local fallback",
+                                node.building, index, "alive" if node.alive("controller") else "gone")
+                fallback = True
+                lat = math.nan
+                local = observation_from(meas, self.filler)
+                sp = self.fallback_ctrl.safe_setpoints(local)
+                self.fallback_slots.append(index)
+            sim.step(sp, {"fallback": float(fallback), "command_latency_ms": lat})
+            node.extra_diagnostics.update(fallback_slots=len(self.fallback_slots), stale_commands=self.stale_commands,
+                                          slot=index, mode="fallback" if fallback else "controller")
+            node.publish_diagnostics(self.header(index))
+            self.loop_ms.append((time.perf_counter() - t0) * 1e3)
+            if slot_end is not None:
+                pause = slot_end - time.perf_counter()
+                if pause > 0:
+                    node.stop.wait(pause)
+            self.drain_commands()
+        elapsed = time.perf_counter() - t_start
+        if sim.done:
+            self.publish_slot(sim.index, None, fallback)
+        summary = self.summary(elapsed)
+        node.extra_diagnostics["summary"] = {k: summary[k] for k in ("kpis", "fallback_slots", "published")}
+        node.publish_diagnostics(self.header(sim.index), done=True)
+        if opts.linger_s > 0:
+            node.stop.wait(opts.linger_s)
+        queryable.undeclare()
+        return summary
+
+    def summary(self, elapsed_s: float) -> dict:
+        traj = self.sim.trajectory()
+        kpis = compute_kpis(traj) if len(traj) else {}
+
+        def pct(xs, q):
+            return float(np.percentile(xs, q)) if xs else None
+
+        out = {
+            "site": self.node.site, "building": self.node.building, "scenario": self.scenario.name,
+            "dates": [d.isoformat() for d in self.dates], "slots": len(traj), "complete": self.sim.done,
+            "clock": self.opts.clock, "kpis": kpis, "fallback_slots": self.fallback_slots,
+            "stale_commands": self.stale_commands, "published": self.published,
+            "counters": self.node.counters.as_dict(), "dropped": self.node.inbox.dropped,
+            "loop_s": elapsed_s, "t_start_epoch": getattr(self, "t_start_epoch", None),
+            "latency_ms": {"p50": pct(self.latency_ms, 50), "p99": pct(self.latency_ms, 99),
+                           "max": max(self.latency_ms) if self.latency_ms else None},
+            "transport_ms": {"p50": pct(self.transport_ms, 50), "p99": pct(self.transport_ms, 99)},
+            "loop_ms": {"mean": float(np.mean(self.loop_ms)) if self.loop_ms else None,
+                        "p99": pct(self.loop_ms, 99)},
+            "latency_samples_ms": self.latency_ms, "transport_samples_ms": self.transport_ms,
+        }
+        if self.opts.trajectory:
+            traj.save(self.opts.trajectory)
+            out["trajectory"] = self.opts.trajectory
+        return out
+
+
+def run_twin(opts: TwinOptions, *, site: str, building: str, listen=(), connect=(), mode: str = "peer") -> dict:
+    """Run the twin node to the end of its days (or until SIGINT/SIGTERM); returns its summary."""
+    node = NodeBase("twin", site, building, list(listen), list(connect), mode)
+    twin = _Twin(opts, node)  # loads the scenario first: bad input fails before any session opens
+    node.stop.install()
+    with node:
+        summary = twin.run()
+    if opts.summary:
+        Path(opts.summary).parent.mkdir(parents=True, exist_ok=True)
+        Path(opts.summary).write_text(json.dumps(jsonable(summary)))
+    return summary
