@@ -1,0 +1,306 @@
+"""DDPG (Lillicrap et al., 2016) for the building-microgrid supervisors, in one file, CleanRL-style.
+
+Read top to bottom: the hyperparameters (a dataclass, with the paper's values as the ``paper`` preset),
+the actor and the critic, then :func:`train`, one linear loop: act with exploration noise on a batch of
+buildings (``BatchTwin``, the vectorised plant), store the transitions, update the critic towards
+``r + gamma Q'(s', mu'(s'))`` and the actor along ``grad_a Q(s, mu(s))``, soft-update the targets; at
+the end of each day log the episode returns; every ``eval_every`` episodes evaluate on validation days.
+``controllers/td3.py`` is this file with the smallest diff that makes it TD3.
+
+The state, action and reward (the paper's scenario 3 "pure", or scenario 2 "combo") live in
+``controllers/mdp.py``; the replay buffer and OU noise in ``controllers/replay.py``; the run folder and
+the evaluation in ``controllers/runs.py``.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import sys
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .mdp import BatchTwin, TaskConfig, make_task
+from .replay import OUNoise, ReplayBuffer
+from .runs import RunFolder, evaluate_actor, score, split_validation
+
+ALGORITHM = "ddpg"
+
+
+@dataclass
+class Hyperparameters:
+    """Everything a DDPG run depends on; one seed drives numpy, torch and the twin."""
+
+    seed: int = 1
+    """Seed of the run (network initialisation, exploration, replay sampling, training days)."""
+    scenario: str = "kolkata-summer"
+    """Scenario trained on (its training days, minus the validation days)."""
+    episodes: int = 1600
+    """Training episodes, each one building-day of 48 slots on a random training date."""
+    num_envs: int = 16
+    """Buildings stepped together by the vectorised plant (episodes run in batches of this size)."""
+    hidden: int = 256
+    """Units of each of the two hidden layers of actor and critic."""
+    norm: str = "layer"
+    """Normalisation after each hidden layer: ``batch`` (the paper), ``layer`` or ``none``."""
+    actor_lr: float = 3e-4
+    """Adam learning rate of the actor."""
+    critic_lr: float = 1e-3
+    """Adam learning rate of the critic."""
+    gamma: float = 0.99
+    """Discount factor per 30-minute slot."""
+    tau: float = 0.005
+    """Soft target update rate."""
+    batch_size: int = 256
+    """Mini-batch size of each update."""
+    buffer_size: int = 300_000
+    """Replay buffer capacity, in transitions."""
+    learning_starts: int = 4_000
+    """Transitions gathered with uniformly random actions before learning starts."""
+    updates_per_step: int = 4
+    """Gradient updates per batched step (one step adds ``num_envs`` x agents transitions)."""
+    noise_sigma: float = 0.35
+    """Initial standard deviation of the Ornstein-Uhlenbeck exploration noise (actions in [-1, 1])."""
+    noise_sigma_end: float = 0.05
+    """Final noise level; it decays linearly over ``noise_decay`` of the episodes."""
+    noise_decay: float = 0.7
+    """Share of the episodes over which the noise decays."""
+    noise_theta: float = 0.15
+    """Mean reversion of the OU noise per slot."""
+    validation_days: int = 5
+    """Last training days held out for model selection (0: keep the final actor)."""
+    eval_every: int = 160
+    """Episodes between evaluations on the validation days."""
+    threads: int = 1
+    """torch intra-op threads (the machine is shared)."""
+    task: TaskConfig = field(default_factory=TaskConfig)
+    """State, action and reward (controllers/mdp.py)."""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.task, dict):
+            self.task = TaskConfig(**self.task)
+        if self.norm not in ("batch", "layer", "none"):
+            raise ValueError(f"hyperparameters.norm must be batch, layer or none, got {self.norm!r}")
+        for name in ("episodes", "num_envs", "hidden", "batch_size", "buffer_size", "eval_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"hyperparameters.{name} must be >= 1, got {getattr(self, name)}")
+
+
+def preset(name: str, agent: str = "ddpg", **overrides) -> Hyperparameters:
+    """``paper``: the paper's settings (two hidden layers of 128 with batch normalisation, Adam 1e-3,
+    tau 0.001, batch 128, OU noise from 0.35, 100 episodes for DRL and 50 for Combo, one building at a
+    time, the paper's state, layout and reward). ``default``: ours, measured better (docs/learning.md)."""
+    combo = agent == "combo"
+    if name == "paper":
+        hp = Hyperparameters(
+            episodes=50 if combo else 100, num_envs=1, hidden=128, norm="batch", actor_lr=1e-3, critic_lr=1e-3,
+            tau=0.001, batch_size=128, buffer_size=50_000, learning_starts=128, updates_per_step=1,
+            noise_sigma=0.35, noise_sigma_end=0.05, noise_decay=1.0, validation_days=0, eval_every=10_000,
+            task=TaskConfig(task="combo" if combo else "pure", layout="zone", features="paper", reward="paper",
+                            w_c_mode="increment"))
+    elif name == "default":
+        hp = Hyperparameters(task=TaskConfig(task="combo" if combo else "pure"))
+        if combo:  # an eMPC solve per step: fewer, cheaper episodes
+            hp = dataclasses.replace(hp, episodes=320, num_envs=8, updates_per_step=2, learning_starts=1_500,
+                                     eval_every=80)
+    else:
+        raise ValueError(f"preset must be 'paper' or 'default', got {name!r}")
+    task_over = {k[5:]: overrides.pop(k) for k in list(overrides) if k.startswith("task_")}
+    if task_over:
+        hp = dataclasses.replace(hp, task=dataclasses.replace(hp.task, **task_over))
+    return dataclasses.replace(hp, **overrides)
+
+
+def _mlp(inp: int, out: int, hidden: int, norm: str) -> nn.Sequential:
+    def block(i):
+        layers = [nn.Linear(i, hidden)]
+        if norm == "batch":
+            layers.append(nn.BatchNorm1d(hidden))
+        elif norm == "layer":
+            layers.append(nn.LayerNorm(hidden))
+        return layers + [nn.ReLU()]
+
+    return nn.Sequential(*block(inp), *block(hidden), nn.Linear(hidden, out))
+
+
+class Actor(nn.Module):
+    """mu(s): two hidden layers, tanh output in [-1, 1]."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256, norm: str = "layer"):
+        super().__init__()
+        self.net = _mlp(obs_dim, act_dim, hidden, norm)
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.net(s))
+
+
+class Critic(nn.Module):
+    """Q(s, a): the action enters with the state at the first layer."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256, norm: str = "layer"):
+        super().__init__()
+        self.net = _mlp(obs_dim + act_dim, 1, hidden, norm)
+
+    def forward(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([s, a], dim=1))
+
+
+def checkpoint_config(hp: Hyperparameters, obs_dim: int, act_dim: int, agent: str) -> dict:
+    return {"algorithm": ALGORITHM, "agent": agent, "obs_dim": obs_dim, "act_dim": act_dim,
+            "hyperparameters": dataclasses.asdict(hp), "task": hp.task.to_dict()}
+
+
+def train(hp: Hyperparameters, out: str | None = None, *, agent: str = "ddpg", progress: bool = True,
+          empc_factory=None, on_eval=None, test_days: int | None = None) -> dict:
+    """Train, write the run folder ``out`` (if given) and return a summary dict.
+
+    ``on_eval(summary_row, actor)`` is called after every validation evaluation (the benchmark uses it).
+    ``test_days``: evaluate the selected actor on that many test days at the end (None: all, 0: none).
+    """
+    from twin.scenario import load_scenario
+
+    torch.set_num_threads(hp.threads)
+    torch.manual_seed(hp.seed)
+    rng_env, rng_noise, rng_buffer, rng_explore = (np.random.default_rng(s)
+                                                   for s in np.random.SeedSequence(hp.seed).spawn(4))
+    sc = load_scenario(hp.scenario)
+    train_dates, val_dates = split_validation(sc, hp.validation_days)
+    task = make_task(sc, hp.task, empc_factory)
+    twin = BatchTwin(sc, hp.num_envs, dates=train_dates)
+    B, A = hp.num_envs, task.agents
+    run = RunFolder(out)
+    run.write_hyperparameters(hp)
+    config = checkpoint_config(hp, task.obs_dim, task.act_dim, agent)
+
+    actor = Actor(task.obs_dim, task.act_dim, hp.hidden, hp.norm)
+    qf = Critic(task.obs_dim, task.act_dim, hp.hidden, hp.norm)
+    target_actor, qf_target = copy.deepcopy(actor).eval(), copy.deepcopy(qf).eval()
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=hp.actor_lr)
+    q_opt = torch.optim.Adam(qf.parameters(), lr=hp.critic_lr)
+    rb = ReplayBuffer(task.obs_dim, task.act_dim, hp.buffer_size, rng_buffer)
+    noise = OUNoise((B * A, task.act_dim), rng_noise, theta=hp.noise_theta, sigma=hp.noise_sigma)
+
+    def states_of(views):
+        return np.concatenate([task.state(o, f, b) for b, (o, f) in enumerate(views)])
+
+    def sigma_at(episode):
+        frac = min(1.0, episode / max(1.0, hp.noise_decay * hp.episodes))
+        return hp.noise_sigma + frac * (hp.noise_sigma_end - hp.noise_sigma)
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=hp.episodes, desc=f"train {agent}", unit="ep", file=sys.stderr, dynamic_ncols=True)
+    task.reset(B, hp.seed) if hp.task.task == "combo" else task.reset(B)
+    views = twin.reset(rng_env)
+    obs = states_of(views)
+    episode, env_steps, updates = 0, 0, 0
+    ret, cost, tdis = np.zeros(B), np.zeros(B), np.zeros(B)
+    best = {"score": np.inf, "state": None, "episode": None, "kpis": None}
+    next_eval = hp.eval_every
+    while episode < hp.episodes:
+        # act: random actions first, then the actor plus OU noise
+        if rb.size < hp.learning_starts:
+            actions = rng_explore.uniform(-1.0, 1.0, (B * A, task.act_dim))
+        else:
+            actor.eval()
+            with torch.no_grad():
+                actions = actor(torch.from_numpy(obs)).numpy().astype(float)
+            actor.train()
+            noise.sigma = sigma_at(episode)
+            actions = np.clip(actions + noise(), -1.0, 1.0)
+        setpoints = [task.setpoints(actions[b * A:(b + 1) * A], o, f, b) for b, (o, f) in enumerate(views)]
+        step = twin.step(setpoints, rng_env)
+        rewards = np.concatenate([task.reward(step.result, b, step.disc_zone_kh[b], views[b][0]) for b in range(B)])
+        next_obs = states_of(step.next_views)
+        rb.add(obs, actions, rewards, next_obs)  # day end is a truncation: no done flag, bootstrap on
+        env_steps += B
+        ret += rewards.reshape(B, A).sum(axis=1) / hp.task.reward_scale
+        cost += step.result.cost_rs
+        tdis += step.disc_zone_kh.sum(axis=1)
+        views = step.views
+
+        if step.truncated:  # all buildings finish their day together
+            for b in range(B):
+                run.episode({"episode": episode + b + 1, "env_steps": env_steps, "wall_s": run.wall_s(),
+                             "return": float(ret[b]), "cost_rs": float(cost[b]), "tdis_kh": float(tdis[b]),
+                             "noise_sigma": noise.sigma})
+            episode += B
+            ret[:], cost[:], tdis[:] = 0.0, 0.0, 0.0
+            noise.reset()
+            if hp.task.task == "combo":
+                for b in range(B):
+                    task.reset_one(b, hp.seed)
+            obs = states_of(views)
+            if bar is not None:
+                recent = [r["return"] for r in run.episodes[-50:]]
+                bar.update(min(B, hp.episodes - bar.n))
+                bar.set_postfix({"return": f"{run.episodes[-1]['return']:.0f}", "recent": f"{np.mean(recent):.0f}",
+                                 "steps/s": f"{env_steps / run.wall_s():.0f}"})
+            if val_dates and (episode >= next_eval or episode >= hp.episodes):
+                next_eval += hp.eval_every
+                kpis, _ = evaluate_actor(actor, hp.task, sc, val_dates, seed=hp.seed, name=agent,
+                                         empc_factory=empc_factory)
+                s = score(kpis, hp.task.comfort_weight_rs_per_kh)
+                row = {"episode": episode, "env_steps": env_steps, "wall_s": run.wall_s(),
+                       "val_cost_rs": kpis["cost_rs"], "val_tdis_kh": kpis["tdis_kh"], "val_score": s}
+                run.evaluation(row)
+                if s < best["score"]:
+                    best = {"score": s, "state": copy.deepcopy(actor.state_dict()), "episode": episode, "kpis": kpis}
+                if on_eval is not None:
+                    on_eval(row, actor)
+        else:
+            obs = next_obs
+
+        # learn
+        if rb.size >= max(hp.learning_starts, hp.batch_size):
+            for _ in range(hp.updates_per_step):
+                s, a, r, s2, d = rb.sample(hp.batch_size)
+                with torch.no_grad():
+                    q_next = qf_target(s2, target_actor(s2))
+                    y = r + hp.gamma * (1.0 - d) * q_next
+                q_loss = F.mse_loss(qf(s, a), y)
+                q_opt.zero_grad()
+                q_loss.backward()
+                q_opt.step()
+
+                actor_loss = -qf(s, actor(s)).mean()
+                actor_opt.zero_grad()
+                actor_loss.backward()
+                actor_opt.step()
+
+                with torch.no_grad():  # soft target updates
+                    for net, tgt in ((actor, target_actor), (qf, qf_target)):
+                        torch._foreach_lerp_(list(tgt.parameters()), list(net.parameters()), hp.tau)
+                        for bt, bn in zip(tgt.buffers(), net.buffers(), strict=True):
+                            bt.copy_(bn)
+                updates += 1
+    if bar is not None:
+        bar.close()
+
+    final_state = copy.deepcopy(actor.state_dict())
+    run.save_actor(actor, config, "final")
+    if best["state"] is not None:
+        actor.load_state_dict(best["state"])
+    actor.eval()
+    run.save_actor(actor, config)
+    summary = {"agent": agent, "algorithm": ALGORITHM, "seed": hp.seed, "scenario": hp.scenario,
+               "episodes": episode, "env_steps": env_steps, "updates": updates, "wall_s": run.wall_s(),
+               "env_steps_per_s": env_steps / run.wall_s(), "selected_episode": best["episode"] or episode,
+               "validation_kpis": best["kpis"], "validation_dates": [d.isoformat() for d in val_dates]}
+    if test_days is None or test_days > 0:
+        dates = list(sc.test_days)[: test_days or None]
+        kpis, _ = evaluate_actor(actor, hp.task, sc, dates, seed=hp.seed, name=agent, empc_factory=empc_factory)
+        summary["test_kpis"] = kpis
+        summary["test_dates"] = [d.isoformat() for d in dates]
+    run.write_json("summary.json", summary)
+    run.close(f"{agent} ({ALGORITHM}) on {hp.scenario}, seed {hp.seed}")
+    summary["actor"] = actor
+    summary["final_state"] = final_state
+    summary["run"] = run
+    return summary

@@ -1,0 +1,129 @@
+"""The learning supervisors as controllers: ``ddpg`` and ``td3`` (pure DRL, the paper's scenario 3) and
+``combo`` (DDPG tunes the HVAC eMPC's weights and runs the battery, scenario 2).
+
+Each loads a checkpoint folder - ``actor.pt`` (a torch state dict) and ``config.json`` (algorithm,
+hyperparameters and the task: state, action and reward definitions) - and acts with the actor,
+deterministically (no exploration noise), on the same state the agent was trained on
+(``controllers/mdp.py``). Without ``checkpoint=`` the one shipped for the scenario in
+``controllers/checkpoints/<scenario>/<agent>/`` is used, falling back to the default scenario's (with a
+log line) when none was trained for it.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from twin.forecast import Forecast
+from twin.interface import Observation, Setpoints
+
+from .base import Controller, register
+from .mdp import FORECAST_SLOTS, TaskConfig, make_task
+
+__all__ = ["LearnedSupervisor", "DdpgController", "Td3Controller", "ComboController", "CHECKPOINTS",
+           "load_actor", "shipped_checkpoint"]
+
+log = logging.getLogger(__name__)
+
+CHECKPOINTS = Path(__file__).parent / "checkpoints"
+DEFAULT_SCENARIO = "kolkata-summer"
+
+
+def shipped_checkpoint(agent: str, scenario: str = DEFAULT_SCENARIO) -> Path:
+    """The shipped checkpoint folder of ``agent`` for ``scenario`` (else the default scenario's)."""
+    path = CHECKPOINTS / scenario / agent
+    if (path / "actor.pt").exists():
+        return path
+    fallback = CHECKPOINTS / DEFAULT_SCENARIO / agent
+    if scenario != DEFAULT_SCENARIO:
+        log.info("no %s checkpoint for scenario %r; using the %s one", agent, scenario, DEFAULT_SCENARIO)
+    return fallback
+
+
+def load_actor(folder: str | Path):
+    """(actor module in eval mode, config dict) of a checkpoint folder."""
+    folder = Path(folder)
+    cfg_path, w_path = folder / "config.json", folder / "actor.pt"
+    if not cfg_path.exists() or not w_path.exists():
+        raise FileNotFoundError(f"checkpoint folder {str(folder)!r} must hold config.json and actor.pt")
+    cfg = json.loads(cfg_path.read_text())
+    algo = importlib.import_module(f"controllers.{cfg['algorithm']}")
+    hp = cfg["hyperparameters"]
+    actor = algo.Actor(cfg["obs_dim"], cfg["act_dim"], hp["hidden"], hp["norm"])
+    actor.load_state_dict(torch.load(w_path, map_location="cpu", weights_only=True))
+    actor.eval()
+    return actor, cfg
+
+
+class LearnedSupervisor(Controller):
+    """A trained actor behind the controller protocol."""
+
+    name = "learned"
+    agent = "ddpg"
+    horizon = FORECAST_SLOTS
+
+    def __init__(self, checkpoint: str | None = None, actor=None, task: TaskConfig | dict | None = None,
+                 empc_factory=None, **_ignored):
+        super().__init__()
+        self.checkpoint = checkpoint
+        self._actor = actor
+        self._task_cfg = task
+        self._empc_factory = empc_factory
+
+    def reset(self, scenario, seed=None) -> None:
+        super().reset(scenario, seed)
+        if self._actor is not None:
+            actor, task = self._actor, self._task_cfg
+        else:
+            folder = Path(self.checkpoint) if self.checkpoint else shipped_checkpoint(self.agent, scenario.name)
+            actor, cfg = load_actor(folder)
+            task = cfg["task"]
+        cfg = task if isinstance(task, TaskConfig) else TaskConfig(**task)
+        self.actor = actor
+        self.actor.eval()
+        self.task = make_task(scenario, cfg, self._empc_factory)
+        self.task.reset(1, seed) if cfg.task == "combo" else self.task.reset(1)
+        self.horizon = max(FORECAST_SLOTS, cfg.empc_horizon)
+
+    def act(self, observation: Observation, forecast: Forecast) -> Setpoints:
+        s = self.task.state(observation, forecast, 0)
+        with torch.no_grad():
+            a = self.actor(torch.from_numpy(s)).numpy().astype(float)
+        sp = self.task.setpoints(a, observation, forecast, 0)
+        self.diagnostics = {"action_battery": float(np.mean(a[:, 0]))}
+        if self.task.cfg.task == "combo":
+            self.diagnostics["w_c"] = float(self.task.w_c[0])
+            for k, v in (getattr(self.task.empcs[0], "diagnostics", None) or {}).items():
+                if np.ndim(v) == 0 and not isinstance(v, str):
+                    self.diagnostics[f"empc_{k}"] = v
+        return sp
+
+
+@register
+class DdpgController(LearnedSupervisor):
+    """Pure DRL by DDPG: battery power and zone airflows from the actor (scenario 3)."""
+
+    name = "ddpg"
+    agent = "ddpg"
+
+
+@register
+class Td3Controller(LearnedSupervisor):
+    """Pure DRL by TD3: battery power and zone airflows from the actor (scenario 3)."""
+
+    name = "td3"
+    agent = "td3"
+
+
+@register
+class ComboController(LearnedSupervisor):
+    """Combo: the actor sets the battery power and the eMPC's comfort weight w_c each slot; the HVAC eMPC
+    computes the airflows with those weights (scenario 2)."""
+
+    name = "combo"
+    agent = "combo"

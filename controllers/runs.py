@@ -1,0 +1,155 @@
+"""What DDPG and TD3 share around the training loop: the split of validation days, the closed-loop
+evaluation of an actor, and the run folder (hyperparameters, episode CSV, training curve, checkpoint).
+
+Model selection uses *validation* days: the last training days, held out of the episodes. The scenario's
+test days are only ever used to report the selected checkpoint.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from dataclasses import asdict, is_dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+__all__ = ["split_validation", "evaluate_actor", "RunFolder", "score"]
+
+
+def split_validation(scenario, validation_days: int):
+    """(training dates, validation dates): the last ``validation_days`` training days are held out."""
+    days = list(scenario.train_days)
+    if validation_days <= 0:
+        return days, []
+    if validation_days >= len(days):
+        raise ValueError(f"validation_days must be < the {len(days)} training days of {scenario.name!r}, "
+                         f"got {validation_days}")
+    return days[:-validation_days], days[-validation_days:]
+
+
+def score(kpis: dict, comfort_weight_rs_per_kh: float) -> float:
+    """The figure checkpoints are ranked by: cost + W * tdis (lower is better). [Rs]"""
+    return float(kpis["cost_rs"] + comfort_weight_rs_per_kh * kpis["tdis_kh"])
+
+
+def evaluate_actor(actor, task_cfg, scenario, dates, *, seed: int = 0, name: str = "ddpg", empc_factory=None):
+    """Closed-loop KPIs of ``actor`` on consecutive ``dates`` (the same loop as ``cotwin simulate``)."""
+    from twin.kpi import compute_kpis
+    from twin.sim import simulate
+
+    from .drl import LearnedSupervisor
+
+    ctrl = LearnedSupervisor(actor=actor, task=task_cfg, empc_factory=empc_factory)
+    ctrl.name = name
+    was_training = actor.training
+    traj = simulate(scenario, ctrl, dates=list(dates), seed=seed)
+    actor.train(was_training)
+    return compute_kpis(traj), traj
+
+
+def _plain(obj):
+    if is_dataclass(obj):
+        return asdict(obj)
+    return obj
+
+
+class RunFolder:
+    """A training run's folder: ``hyperparameters.json``, ``episodes.csv``, ``evaluations.csv``,
+    ``training_curve.png``, and the checkpoint (``actor.pt``, ``config.json``; the best-on-validation
+    actor in ``best/``)."""
+
+    EPISODE_FIELDS = ("episode", "env_steps", "wall_s", "return", "cost_rs", "tdis_kh", "noise_sigma")
+    EVAL_FIELDS = ("episode", "env_steps", "wall_s", "val_cost_rs", "val_tdis_kh", "val_score")
+
+    def __init__(self, path: str | Path | None):
+        self.path = Path(path) if path else None
+        self.episodes: list[dict] = []
+        self.evaluations: list[dict] = []
+        self.t0 = time.perf_counter()
+        if self.path:
+            self.path.mkdir(parents=True, exist_ok=True)
+
+    def wall_s(self) -> float:
+        return time.perf_counter() - self.t0
+
+    def write_hyperparameters(self, hp) -> None:
+        if self.path:
+            (self.path / "hyperparameters.json").write_text(json.dumps(_plain(hp), indent=2))
+
+    def episode(self, row: dict) -> None:
+        self.episodes.append(row)
+        self._append("episodes.csv", self.EPISODE_FIELDS, row, len(self.episodes) == 1)
+
+    def evaluation(self, row: dict) -> None:
+        self.evaluations.append(row)
+        self._append("evaluations.csv", self.EVAL_FIELDS, row, len(self.evaluations) == 1)
+
+    def _append(self, name: str, fields, row: dict, first: bool) -> None:
+        """CSV rows are written as they come, so a running training can be watched."""
+        if not self.path:
+            return
+        with open(self.path / name, "w" if first else "a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(fields), extrasaction="ignore")
+            if first:
+                w.writeheader()
+            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+
+    def save_actor(self, actor, config: dict, sub: str = "") -> Path | None:
+        if not self.path:
+            return None
+        d = self.path / sub if sub else self.path
+        d.mkdir(parents=True, exist_ok=True)
+        torch.save(actor.state_dict(), d / "actor.pt")
+        (d / "config.json").write_text(json.dumps(config, indent=2))
+        return d
+
+    def write_json(self, name: str, data: dict) -> None:
+        if self.path:
+            (self.path / name).write_text(json.dumps(data, indent=2))
+
+    def close(self, title: str = "") -> None:
+        """Write the training curve (the CSVs are already written)."""
+        if self.path:
+            self.plot(title)
+
+    def plot(self, title: str = "") -> None:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        if not self.episodes:
+            return
+        ep = np.array([r["episode"] for r in self.episodes])
+        ret = np.array([r["return"] for r in self.episodes])
+        k = max(1, min(50, len(ret) // 10))
+        smooth = np.convolve(ret, np.ones(k) / k, mode="valid")
+        fig, axes = plt.subplots(1, 2 if self.evaluations else 1, figsize=(11 if self.evaluations else 6, 3.6),
+                                 squeeze=False)
+        ax = axes[0, 0]
+        ax.plot(ep, ret, ".", ms=2, alpha=0.3, label="episode return")
+        ax.plot(ep[k - 1:], smooth, "-", lw=1.5, label=f"mean of {k}")
+        ax.set_xlabel("episode (building-day)")
+        ax.set_ylabel("return (unscaled reward)")
+        ax.legend(loc="lower right", fontsize=8)
+        ax.grid(alpha=0.3)
+        if self.evaluations:
+            ax = axes[0, 1]
+            e = np.array([r["episode"] for r in self.evaluations])
+            ax.plot(e, [r["val_cost_rs"] for r in self.evaluations], "o-", ms=3, label="cost [Rs]")
+            ax.set_xlabel("episode")
+            ax.set_ylabel("validation cost [Rs]")
+            ax2 = ax.twinx()
+            ax2.plot(e, [r["val_tdis_kh"] for r in self.evaluations], "s-", ms=3, color="tab:red",
+                     label="tdis [K h]")
+            ax2.set_ylabel("validation tdis [K h]", color="tab:red")
+            ax.grid(alpha=0.3)
+            ax.set_title("validation days (held out of training)", fontsize=9)
+        if title:
+            fig.suptitle(title, fontsize=10)
+        fig.tight_layout()
+        fig.savefig(self.path / "training_curve.png", dpi=110)
+        plt.close(fig)

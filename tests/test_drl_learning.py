@@ -1,0 +1,194 @@
+"""The learning supervisors' building blocks and tiny real training runs (DDPG, TD3, Combo)."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from drl_fakes import FakeEmpc
+from hypothesis import given
+from hypothesis import strategies as st
+from numpy.testing import assert_allclose
+
+from controllers.mdp import BatchTwin, TaskConfig, make_task, observation_of
+from controllers.replay import OUNoise, ReplayBuffer
+from twin.sim import Simulator
+
+TINY = dict(num_envs=2, learning_starts=64, batch_size=32, hidden=32, validation_days=1, eval_every=2,
+            updates_per_step=1)
+
+
+def test_replay_buffer_wraps_and_samples():
+    rb = ReplayBuffer(3, 2, 5, np.random.default_rng(0))
+    for i in range(7):
+        rb.add(np.full((1, 3), i), np.full((1, 2), -i), [float(i)], np.full((1, 3), i + 1))
+    assert len(rb) == 5
+    assert set(rb.rew[:, 0].astype(int)) == {2, 3, 4, 5, 6}
+    s, a, r, s2, d = rb.sample(8)
+    assert s.shape == (8, 3) and a.shape == (8, 2) and r.shape == (8, 1) and d.sum() == 0
+    assert_allclose(s2.numpy(), s.numpy() + 1)
+    with pytest.raises(ValueError, match="capacity"):
+        ReplayBuffer(3, 2, 0, np.random.default_rng(0))
+
+
+def test_ou_noise_is_seeded_and_mean_reverting():
+    a = OUNoise((4, 2), np.random.default_rng(1), sigma=0.3)
+    b = OUNoise((4, 2), np.random.default_rng(1), sigma=0.3)
+    xa = np.array([a() for _ in range(2000)])
+    xb = np.array([b() for _ in range(2000)])
+    assert_allclose(xa, xb)
+    assert abs(xa.mean()) < 0.1
+    # stationary sd of the discretised process: sigma / sqrt(theta (2 - theta))
+    assert_allclose(xa[200:].std(), 0.3 / np.sqrt(0.15 * 1.85), rtol=0.2)
+
+
+@pytest.mark.parametrize("layout,features,dim", [("central", "paper", 11), ("central", "rich", 42),
+                                                 ("zone", "paper", 11), ("zone", "rich", 32)])
+def test_pure_task_dimensions_and_rotation(summer, layout, features, dim):
+    task = make_task(summer, TaskConfig(layout=layout, features=features))
+    assert task.obs_dim == dim
+    twin = BatchTwin(summer, 1)
+    obs, fc = twin.reset(np.random.default_rng(0))[0]
+    x = task.state(obs, fc)
+    assert x.shape == (task.agents, dim) and x.dtype == np.float32 and np.all(np.isfinite(x))
+    if layout == "zone":
+        t = (obs.zone_temperature_c - 25.0) / 5.0
+        for i in range(7):  # the paper's rotation: the zone's own temperature first
+            assert_allclose(x[i, 2:9], np.roll(t, -i), rtol=1e-6)
+
+
+@given(st.lists(st.one_of(st.floats(-5, 5), st.just(float("nan"))), min_size=16, max_size=16),
+       st.sampled_from(["central", "zone"]))
+def test_actions_always_map_into_the_plant_bounds(summer_task_views, values, layout):
+    obs, fc = summer_task_views
+    task = make_task_cached(layout)
+    a = np.array(values[: task.agents * task.act_dim] + [0.0] * max(0, task.agents * task.act_dim - 16))
+    sp = task.setpoints(a[: task.agents * task.act_dim], obs, fc)
+    p = task.params
+    assert np.all(sp.flow_kg_s >= np.asarray(p.hvac.flow_lo) - 1e-12)
+    assert np.all(sp.flow_kg_s <= np.asarray(p.hvac.flow_hi) + 1e-12)
+    assert -p.battery.max_discharge_kw - 1e-9 <= sp.battery_kw <= p.battery.max_charge_kw + 1e-9
+    assert sp.dg_kw == 0.0  # grid up: the documented rule keeps the generator off
+
+
+_TASKS = {}
+
+
+def make_task_cached(layout):
+    from twin.scenario import load_scenario
+
+    if layout not in _TASKS:
+        _TASKS[layout] = make_task(load_scenario("kolkata-summer"), TaskConfig(layout=layout))
+    return _TASKS[layout]
+
+
+@pytest.fixture(scope="module")
+def summer_task_views():
+    from twin.scenario import load_scenario
+
+    twin = BatchTwin(load_scenario("kolkata-summer"), 1)
+    return twin.reset(np.random.default_rng(0))[0]
+
+
+def test_full_and_off_actions_reach_the_flow_limits(summer):
+    task = make_task(summer, TaskConfig(layout="central"))
+    twin = BatchTwin(summer, 1)
+    obs, fc = twin.reset(np.random.default_rng(0))[0]
+    off = task.setpoints(np.full(8, -0.96), obs, fc)  # what tanh gives for "off"
+    full = task.setpoints(np.full(8, 0.96), obs, fc)
+    assert np.all(off.flow_kg_s == 0.0)
+    assert_allclose(full.flow_kg_s, summer.params.hvac.flow_hi)
+
+
+def test_batch_twin_observes_like_the_simulator(summer):
+    """Training sees exactly what a controller sees under simulate()."""
+    twin = BatchTwin(summer, 2, randomize_initial=False)
+    rng = np.random.default_rng(3)
+    views = twin.reset(rng)
+    date = twin.core.dates[1]
+    sim = Simulator(summer, [date])
+    task = make_task(summer, TaskConfig())
+    for _ in range(5):
+        o_sim = sim.observe()
+        o_tw, f_tw = views[1]
+        for field in ("zone_temperature_c", "outdoor_temperature_c", "soc", "price_rs_per_kwh", "hvac_kw",
+                      "comfort_upper_c", "slot"):
+            assert_allclose(np.asarray(getattr(o_tw, field), float), np.asarray(getattr(o_sim, field), float),
+                            rtol=1e-12, err_msg=field)
+        assert_allclose(task.state(o_tw, f_tw), task.state(o_sim, sim.forecast(48)), rtol=1e-6)
+        sps = [task.setpoints(np.full(8, 0.3), o, f) for o, f in views]
+        sim.step(sps[1])
+        views = twin.step(sps, rng).views
+    # and the observation at midnight continues the day into the next date
+    o = observation_of(twin.core.world, summer.params, date, 0, twin.core.state, 0, None)
+    assert o.slot == 0
+
+
+def _train(agent, seed, **kw):
+    from bridge.learn_commands import run_train
+
+    opts = dict(TINY, **kw)
+    factory = FakeEmpc if agent == "combo" else None
+    return run_train(agent, episodes=opts.pop("episodes", 4), seed=seed, empc_factory=factory, test_days=1, **opts)
+
+
+def _weights(actor):
+    return torch.cat([p.detach().flatten() for p in actor.parameters()]).numpy()
+
+
+def test_ddpg_same_seed_same_run_other_seed_differs():
+    a, b, c = _train("ddpg", 7), _train("ddpg", 7), _train("ddpg", 8)
+    assert_allclose(_weights(a["actor"]), _weights(b["actor"]), rtol=0, atol=0)
+    assert [r["return"] for r in a["run"].episodes] == [r["return"] for r in b["run"].episodes]
+    assert a["test_kpis"]["cost_rs"] == b["test_kpis"]["cost_rs"]
+    assert not np.allclose(_weights(a["actor"]), _weights(c["actor"]))
+
+
+@pytest.mark.parametrize("agent,kw", [("td3", {}), ("combo", {}), ("ddpg", {"task_layout": "zone"})])
+def test_tiny_training_runs_write_a_run_folder(tmp_path, agent, kw):
+    out = tmp_path / agent
+    s = _train(agent, 1, out=str(out), **kw)
+    for name in ("hyperparameters.json", "episodes.csv", "evaluations.csv", "training_curve.png", "actor.pt",
+                 "config.json", "summary.json", "final/actor.pt"):
+        assert (out / name).exists(), name
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["agent"] == agent and cfg["algorithm"] == ("td3" if agent == "td3" else "ddpg")
+    lines = (out / "episodes.csv").read_text().strip().splitlines()
+    assert len(lines) == 1 + s["episodes"]
+    assert s["test_kpis"]["slots"] == 48
+
+
+def test_paper_presets_train(tmp_path):
+    from controllers.ddpg import preset
+
+    hp = preset("paper")
+    assert (hp.hidden, hp.norm, hp.actor_lr, hp.tau, hp.batch_size, hp.noise_sigma, hp.episodes) == \
+        (128, "batch", 1e-3, 0.001, 128, 0.35, 100)
+    assert preset("paper", "combo").episodes == 50
+    assert hp.task.layout == "zone" and hp.task.reward == "paper" and hp.task.paper_lambda_per_k == 0.15
+    from bridge.learn_commands import run_train
+
+    s = run_train("ddpg", preset="paper", episodes=1, seed=0, test_days=1, learning_starts=32, batch_size=16)
+    assert s["episodes"] == 1
+    s = run_train("combo", preset="paper", episodes=1, seed=0, test_days=1, empc_factory=FakeEmpc,
+                  learning_starts=32, batch_size=16)
+    assert s["test_kpis"]["slots"] == 48
+
+
+def test_combo_paper_reward_terms(summer):
+    """r^b at the SOC bounds and the kappa penalties for w_c out of range, with the paper's factors."""
+    cfg = TaskConfig(task="combo", reward="paper", w_c_mode="increment", reward_scale=1.0)
+    task = make_task(summer, cfg, FakeEmpc)
+    task.reset(1)
+    twin = BatchTwin(summer, 1)
+    rng = np.random.default_rng(0)
+    obs, fc = twin.reset(rng)[0]
+    task.w_c[0] = 0.9
+    task.setpoints(np.array([0.0, 1.0]), obs, fc)  # asks for w_c = 1.0: above w_max by 0.1
+    assert task.w_raw[0] == pytest.approx(1.0) and task.w_c[0] == pytest.approx(0.9)
+    step = twin.step([task.setpoints(np.array([0.0, 1.0]), obs, fc)], rng)
+    res = step.result
+    r = task.reward(res, 0, step.disc_zone_kh[0], obs)[0]
+    u = 0.3 * res.price_rs_per_kwh[0]
+    p_net = (res.hvac_kw[0] + res.non_hvac_kw[0] - res.pv_available_kw[0]) * 0.5
+    assert r == pytest.approx(-p_net * u - 0.5 * (1.0 - 0.9), rel=1e-6)  # float32 reward
