@@ -75,7 +75,7 @@ def cmd_control(args) -> int:
 def cmd_record(args) -> int:
     from .recorder import run_recorder
 
-    out = run_recorder(path=args.out, site=args.site, serve=args.serve, buildings=args.buildings or None,
+    out = run_recorder(path=args.out, site=args.site, serve=args.serve, grpc_port=args.grpc_port,
                        **zenoh_options(args))
     _print(out, args.json, f"cotwin record: {out['messages']} messages into {out['path']}")
     return 0
@@ -91,7 +91,11 @@ def cmd_run(args) -> int:
                       timeout_s=args.timeout, sensor_noise=not args.no_sensor_noise,
                       forecast_error=args.forecast_error, log_dir=args.log_dir, progress=not args.json,
                       serve=args.serve)
-    result = run(opts)
+    try:
+        result = run(opts)
+    except RuntimeError as e:  # a process that could not start: its log tail says why
+        print(f"cotwin run: error: {e}", file=sys.stderr)
+        return 1
     if args.json:
         print(json.dumps(result, default=str))
     else:
@@ -181,7 +185,7 @@ def add_subcommands(sub, add_controller_args) -> None:
     s = sub.add_parser("record", help="record cotwin/** into a Rerun .rrd (headless)")
     s.add_argument("--out", help="path of the .rrd (default recordings/cotwin-<time>.rrd)")
     s.add_argument("--serve", action="store_true", help="also serve a live Rerun viewer stream (gRPC)")
-    s.add_argument("--buildings", nargs="*", help="buildings to expect (declares their recorder tokens)")
+    s.add_argument("--grpc-port", type=int, default=9876, help="port of the live viewer stream with --serve")
     s.add_argument("--json", action="store_true")
     add_zenoh_args(s, building=False)
     s.set_defaults(func=cmd_record)

@@ -23,7 +23,6 @@ import time
 
 import numpy as np
 
-from controllers.base import make_controller
 from twin.scenario import Scenario, load_scenario
 
 from .convert import ReadingFiller, forecast_from_msg, observation_from
@@ -31,11 +30,22 @@ from .estimator_node import fetch_scenario
 from .messages import CommandMsg, Estimate, ForecastMsg, Measurement, encode, jsonable
 from .session import NodeBase
 
-__all__ = ["run_controller", "SOURCES"]
+__all__ = ["run_controller", "build_controller", "SOURCES"]
 
 log = logging.getLogger("cotwin.control")
 
 SOURCES = ("measurement", "estimate")
+
+
+def build_controller(name: str, **options):
+    """:func:`controllers.base.make_controller`, without importing every controller family for the
+    baseline: the rule controller alone does not pull in CasADi or torch (seconds of start-up)."""
+    import controllers.rule  # noqa: F401 - registers "rule"
+    from controllers.base import CONTROLLERS, make_controller
+
+    if name in CONTROLLERS:
+        return CONTROLLERS[name](**options)
+    return make_controller(name, **options)
 
 
 class _Slot:
@@ -54,7 +64,7 @@ def run_controller(*, site: str, building: str, controller: str = "rule", option
     """Run the controller node until SIGINT/SIGTERM; returns its counters."""
     if source not in SOURCES:
         raise ValueError(f"source must be one of {SOURCES}, got {source!r}")
-    ctrl = make_controller(controller, **(options or {}))  # unknown names fail here, before any session
+    ctrl = build_controller(controller, **(options or {}))  # unknown names fail here, before any session
     sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
     node = NodeBase("controller", site, building, list(listen), list(connect), mode)
     node.stop.install()

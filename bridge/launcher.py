@@ -84,7 +84,7 @@ class RunOptions:
 
 def resolve_controller(name: str, options: dict) -> tuple[str, int, str | None]:
     """(controller name to use, its horizon, a note if the default was replaced)."""
-    from controllers.base import make_controller
+    from .controller_node import build_controller as make_controller
 
     try:
         ctrl = make_controller(name, **options)
@@ -211,6 +211,74 @@ class _Watcher:
             pass
 
 
+class Mesh:
+    """Hands out endpoints: each new process listens on a fresh loopback port and connects to every
+    process started before it (plus the user's ``--connect``); in client mode only to the routers."""
+
+    def __init__(self, mode: str, connect: list[str]):
+        self.mode = mode
+        self.extra = list(connect)
+        self.listening: list[str] = []
+
+    def endpoints(self) -> tuple[list[str], list[str]]:
+        if self.mode != "peer":
+            return [], list(self.extra)
+        mine = loopback_endpoint()
+        earlier = list(self.listening) + self.extra
+        self.listening.append(mine)
+        return [mine], earlier
+
+
+def start_helpers(mesh: Mesh, *, site: str, buildings: list[str], record: Path | None, serve: bool, estimator: str,
+                  controller: str | None, seed: int, ctrl_argv: list[str], scenario: str | None, log_dir: Path,
+                  verbose: bool) -> list[Proc]:
+    """Recorder, then an estimator (unless ``none``) and a controller per building (unless None)."""
+    procs = []
+    scen = ["--scenario", scenario] if scenario else []
+    if record is not None:
+        ls, cn = mesh.endpoints()
+        argv = ["record", "--out", str(record)] + (["--serve"] if serve else [])
+        procs.append(Proc("recorder", None, argv + _zenoh_argv(ls, cn, mesh.mode, site, None), log_dir, verbose))
+    for b in buildings:
+        if estimator != "none":
+            ls, cn = mesh.endpoints()
+            argv = ["estimate", "--estimator", estimator] + scen
+            procs.append(Proc("estimator", b, argv + _zenoh_argv(ls, cn, mesh.mode, site, b), log_dir, verbose))
+        if controller is not None:
+            ls, cn = mesh.endpoints()
+            argv = ["control", "--controller", controller, "--seed", str(seed),
+                    "--source", "measurement" if estimator == "none" else "estimate"] + ctrl_argv + scen
+            procs.append(Proc("controller", b, argv + _zenoh_argv(ls, cn, mesh.mode, site, b), log_dir, verbose))
+    return procs
+
+
+def watch_startup(helpers: list[Proc], mains: list[Proc], started, reported: set[str]) -> None:
+    """Raise if a helper died before the run started (``started()`` true); log it afterwards."""
+    for p in helpers:
+        rc = p.poll()
+        if rc is None or p.name in reported:
+            continue
+        reported.add(p.name)
+        if not started():
+            raise RuntimeError(f"{p.name} exited with {rc} before the run started:\n{p.log_tail()}")
+        log.warning("run: %s exited with %s during the run", p.name, rc)
+    for p in mains:
+        rc = p.poll()
+        if rc not in (None, 0) and p.name not in reported and not started():
+            reported.add(p.name)
+            raise RuntimeError(f"{p.name} exited with {rc} before the run started:\n{p.log_tail()}")
+
+
+def stop_helpers(helpers: list[Proc]) -> dict[str, int | None]:
+    """Controllers and estimators first, then (after their last diagnostics are out) the recorder."""
+    rcs = stop_processes([p for p in helpers if p.role != "recorder"])
+    recorders = [p for p in helpers if p.role == "recorder"]
+    if recorders:
+        time.sleep(0.3)
+        rcs.update(stop_processes(recorders, timeout=60))
+    return rcs
+
+
 def run(opts: RunOptions) -> dict:
     """Start the processes, run lockstep to the end, stop them; the KPIs and where things are."""
     import zenoh
@@ -228,58 +296,33 @@ def run(opts: RunOptions) -> dict:
     if not opts.no_record:
         from .recorder import default_recording_path
 
-        record = Path(opts.record) if opts.record else default_recording_path(
-            f"run-{sc.name}-{controller}")
+        record = Path(opts.record) if opts.record else default_recording_path(f"run-{sc.name}-{controller}")
         if record.suffix != ".rrd":
             raise ValueError(f"--record must end in .rrd, got {str(record)!r}")
     keep_logs = opts.log_dir is not None
     log_dir = Path(opts.log_dir) if keep_logs else Path(tempfile.mkdtemp(prefix="cotwin-run-"))
     log_dir.mkdir(parents=True, exist_ok=True)
-    peer = opts.mode == "peer"
-
-    def endpoints() -> tuple[list[str], list[str]]:
-        """(listen, connect) for the next process: its own endpoint; every earlier one."""
-        if not peer:
-            return [], list(opts.connect)
-        mine = loopback_endpoint()
-        earlier = list(started) + list(opts.connect)
-        started.append(mine)
-        return [mine], earlier
-
-    started: list[str] = []
-    procs: list[Proc] = []
-    twins: dict[str, Proc] = {}
     result: dict = {"scenario": sc.name, "controller": controller, "controller_requested": opts.controller,
                     "estimator": opts.estimator, "days": opts.days, "seed": opts.seed, "site": opts.site,
                     "dates": [d.isoformat() for d in dates], "recording": str(record) if record else None,
                     "buildings": {}, "complete": False}
     if note:
         result["note"] = note
-    my_listen, my_connect = endpoints()
-    conf = zenoh_config(my_listen + list(opts.listen), my_connect, opts.mode)
-    session = zenoh.open(conf)
+    mesh = Mesh(opts.mode, opts.connect)
+    my_listen, my_connect = mesh.endpoints()
+    session = zenoh.open(zenoh_config(my_listen + list(opts.listen), my_connect, opts.mode))
     watcher = _Watcher(session, opts.site, len(dates) * sc.params.slots_per_day * len(buildings), opts.progress)
+    procs: list[Proc] = []
     try:
-        if record is not None:
-            ls, cn = endpoints()
-            argv = ["record", "--out", str(record)] + (["--serve"] if opts.serve else [])
-            procs.append(Proc("recorder", None, argv + _zenoh_argv(ls, cn, opts.mode, opts.site, None), log_dir,
-                              opts.verbose))
-        for b in buildings:
-            if opts.estimator != "none":
-                ls, cn = endpoints()
-                argv = ["estimate", "--estimator", opts.estimator]
-                procs.append(Proc("estimator", b, argv + _zenoh_argv(ls, cn, opts.mode, opts.site, b), log_dir,
-                                  opts.verbose))
-            ls, cn = endpoints()
-            argv = ["control", "--controller", controller, "--seed", str(opts.seed),
-                    "--source", "measurement" if opts.estimator == "none" else "estimate"] + ctrl_argv
-            procs.append(Proc("controller", b, argv + _zenoh_argv(ls, cn, opts.mode, opts.site, b), log_dir,
-                              opts.verbose))
+        helpers = start_helpers(mesh, site=opts.site, buildings=buildings, record=record, serve=opts.serve,
+                                estimator=opts.estimator, controller=controller, seed=opts.seed,
+                                ctrl_argv=ctrl_argv, scenario=None, log_dir=log_dir, verbose=opts.verbose)
+        procs.extend(helpers)
+        twins: dict[str, Proc] = {}
+        wait_for = ["controller"] + (["estimator"] if opts.estimator != "none" else []) + \
+            (["recorder"] if record is not None else [])
         for i, b in enumerate(buildings):
-            ls, cn = endpoints()
-            wait_for = ["controller"] + (["estimator"] if opts.estimator != "none" else []) + \
-                (["recorder"] if record is not None else [])
+            ls, cn = mesh.endpoints()
             argv = ["twin", "--scenario", opts.scenario, "--days", str(opts.days), "--seed", str(opts.seed),
                     "--clock", opts.clock, "--speed", str(opts.speed), "--timeout", str(opts.timeout_s),
                     "--absent-wait", str(opts.absent_wait_s), "--horizon-slots", str(horizon),
@@ -290,18 +333,16 @@ def run(opts: RunOptions) -> dict:
             if opts.forecast_error:
                 argv += ["--forecast-error", opts.forecast_error]
             twins[b] = Proc("twin", b, argv + _zenoh_argv(ls, cn, opts.mode, opts.site, b), log_dir, opts.verbose)
-        others = list(procs)
-        procs.extend(twins.values())
+            procs.append(twins[b])
         log.info("run: %d processes, logs in %s", len(procs), log_dir)
 
-        # the twins run to the end by themselves
+        # the twins run to the end by themselves; a helper that dies before they start is fatal
+        reported: set[str] = set()
         while any(p.poll() is None for p in twins.values()):
+            watch_startup(helpers, list(twins.values()), lambda: bool(watcher.done_slots), reported)
             time.sleep(0.05)
         twin_rc = {b: p.wait(5) for b, p in twins.items()}
-        workers = [p for p in others if p.role != "recorder"]
-        rcs = stop_processes(workers)
-        time.sleep(0.3)  # let their last diagnostics reach the recorder
-        rcs.update(stop_processes([p for p in others if p.role == "recorder"], timeout=60))
+        rcs = stop_helpers(helpers)
         rcs.update({f"twin-{b}": rc for b, rc in twin_rc.items()})
         result["exit_codes"] = rcs
         complete = True
@@ -319,22 +360,24 @@ def run(opts: RunOptions) -> dict:
         result["complete"] = complete
         first = result["buildings"].get(buildings[0], {})
         result["kpis"] = first.get("kpis", {})
-        t_loop0 = min((s.get("t_start_epoch", t_launch) for s in result["buildings"].values()
-                       if isinstance(s, dict)), default=t_launch)
-        result["timing"] = {"startup_s": t_loop0 - t_launch,
+        starts = [s["t_start_epoch"] for s in result["buildings"].values() if s.get("t_start_epoch")]
+        result["timing"] = {"startup_s": (min(starts) if starts else t_launch) - t_launch,
                             "loop_s": max((s.get("loop_s", 0.0) for s in result["buildings"].values()), default=0.0),
                             "total_s": time.time() - t_launch}
         result["diagnostics"] = {k: {"counters": v.get("counters"), "dropped": v.get("dropped")}
                                  for k, v in watcher.latest.items()}
+        result["launcher_rejected"] = watcher.rejected
         failed = {k: rc for k, rc in rcs.items() if rc not in (0, None)}
         if failed:
             result["failed_processes"] = failed
-            result["logs"] = str(log_dir)
-            keep_logs = True
-        if not complete:
+        if failed or not complete:
             result["logs"] = str(log_dir)
             keep_logs = True
         return result
+    except BaseException:
+        keep_logs = True
+        log.error("run: logs of the processes are in %s", log_dir)
+        raise
     finally:
         watcher.close()
         leftover = [p for p in procs if p.poll() is None]

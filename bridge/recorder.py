@@ -264,13 +264,13 @@ def _flush_takes_blocking() -> bool:
         return False
 
 
-def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", serve: bool = False, listen=(),
-                 connect=(), mode: str = "peer", config_timeout_s: float = 5.0) -> dict:
+def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", serve: bool = False, grpc_port: int = 9876,
+                 listen=(), connect=(), mode: str = "peer", config_timeout_s: float = 5.0) -> dict:
     """Record ``cotwin/<site>/**`` until SIGINT/SIGTERM; returns counts and the path."""
     path = Path(path) if path else default_recording_path()
     if path.suffix != ".rrd":
         raise ValueError(f"a recording path must end in .rrd, got {str(path)!r}")
-    recorder = Recorder(path, serve=serve)
+    recorder = Recorder(path, serve=serve, grpc_port=grpc_port)
     node = NodeBase("recorder", site, SITE_BUILDING, list(listen), list(connect), mode, inbox_size=100_000)
     node.stop.install()
     asked: set[str] = set()
