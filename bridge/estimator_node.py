@@ -19,6 +19,7 @@ import math
 import time
 
 import numpy as np
+import zenoh
 
 from twin.scenario import Scenario, load_scenario
 
@@ -85,7 +86,8 @@ def fetch_scenario(node: NodeBase, timeout_s: float) -> tuple[Scenario, ConfigMs
     deadline = time.monotonic() + timeout_s
     last_error = "no answer"
     while not node.stop and time.monotonic() < deadline:
-        for reply in node.session.get(node.keys.config, timeout=min(2.0, max(deadline - time.monotonic(), 0.1))):
+        for reply in node.session.get(node.keys.config, consolidation=zenoh.ConsolidationMode.NONE,
+                                      timeout=min(2.0, max(deadline - time.monotonic(), 0.1))):
             if reply.ok is None:
                 last_error = "error reply"
                 continue

@@ -4,9 +4,10 @@ what it holds -- entities, messages per key, time range -- and the KPIs of its m
 The KPIs are recomputed by :func:`twin.kpi.compute_kpis` on a trajectory rebuilt from the recorded
 messages: slot k's row takes the zone temperatures of measurement k (start) and k+1 (end), and the
 meters of slot k from measurement k+1's ``last_slot`` (powers, energies, costs, the comfort band). A
-missing reading is replaced by the last valid one. Where the recording also holds the twin's
-ground truth, the same KPIs are computed from the truth rows (``kpis_truth``, equal to the twin's own),
-and the estimator is judged against it (RMS error of the estimates and of the raw readings).
+missing reading is replaced by the last valid one (before the first valid one, by that one). Where the
+recording also holds the twin's ground truth, the same KPIs are computed from the truth rows
+(``kpis_truth``, equal to the twin's own), and the estimator is judged against it (RMS error of the
+estimates and of the raw readings).
 """
 
 from __future__ import annotations
@@ -56,15 +57,18 @@ class Recorded:
     sim_time_s: tuple[float, float] | None = None
 
     def messages(self, key: str, n_zones: int | None = None) -> list:
-        """The decoded messages of one key (sorted by slot, duplicates of a slot kept in order)."""
+        """The decoded messages of one key that validate (sorted by slot, duplicates of a slot kept in order)."""
         info = parse_key(key)
+        if n_zones is None and info is not None:  # the building's config says how many zones it has
+            cfg = self.config(f"cotwin/{info.site}/{info.building}")
+            n_zones = len(cfg.zone_names) if cfg is not None else None
         out = []
         for _slot, _t, text in self.raw.get(key, []):
             try:
                 out.append(decode(text, kind=info.kind if info else None, n_zones=n_zones,
                                   site=info.site if info else None, building=info.building if info else None))
             except MessageError as e:
-                log.warning("inspect: a recorded payload on %s does not validate: %s", key, e)
+                log.debug("inspect: a recorded payload on %s does not validate: %s", key, e)
         out.sort(key=lambda m: m.slot)
         return out
 
@@ -188,10 +192,14 @@ def measurement_trajectory(rec: Recorded, prefix: str):
     zones = _zone_names(rec, prefix, n)
     filled = {}
     last = np.full(n, np.nan)
-    for k in slots:
+    for k in slots:  # a missing reading holds the last valid one ...
         t = np.array([np.nan if v is None else v for v in meas[k].zone_temperature_c], float)
         last = np.where(np.isnan(t), last, t)
         filled[k] = last.copy()
+    nxt = np.full(n, np.nan)
+    for k in reversed(slots):  # ... or, before the first one, takes the first valid one
+        nxt = np.where(np.isnan(filled[k]), nxt, filled[k])
+        filled[k] = np.where(np.isnan(filled[k]), nxt, filled[k])
     tr = TrajectoryRecorder(zones, _meta(rec, prefix, zones, meas[slots[0]].slot_s))
     for k in slots:
         nxt = meas.get(k + 1)
@@ -248,12 +256,16 @@ def _estimator_judgement(rec: Recorded, prefix: str) -> dict | None:
 
 def inspect_recording(path: str | Path) -> dict:
     rec = read_recording(path)
-    counts = {k: len(v) for k, v in sorted(rec.raw.items())}
+    counts, unfit = {}, {}
+    for k in sorted(rec.raw):
+        counts[k] = len(rec.messages(k))  # valid against the building's config (its number of zones)
+        if counts[k] != len(rec.raw[k]):
+            unfit[k] = len(rec.raw[k]) - counts[k]
     out = {
         "path": str(rec.path), "size_bytes": rec.path.stat().st_size, "recordings": rec.recordings,
         "blueprints": rec.blueprints, "timelines": sorted(rec.timelines),
         "entities": dict(sorted(rec.entities.items())), "static_entities": sorted(rec.static_entities),
-        "messages": counts, "rejected": dict(sorted(rec.rejected.items())),
+        "messages": counts, "rejected": dict(sorted(rec.rejected.items())), "recorded_unfit": unfit,
         "sim_time_s": list(rec.sim_time_s) if rec.sim_time_s else None, "buildings": {},
     }
     for prefix in rec.buildings:
@@ -287,7 +299,7 @@ def format_inspection(info: dict) -> str:
         lines.append(f"sim_time {a / 3600:.1f} h .. {b / 3600:.1f} h")
     lines.append(f"{len(info['entities'])} entities; messages per key:")
     for k, n in info["messages"].items():
-        rej = info["rejected"].get(k, 0)
+        rej = info["rejected"].get(k, 0) + info["recorded_unfit"].get(k, 0)
         lines.append(f"  {k:<50} {n:>6}" + (f"   ({rej} rejected)" if rej else ""))
     for k, n in info["rejected"].items():
         if k not in info["messages"]:

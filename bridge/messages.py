@@ -442,6 +442,14 @@ def encode(msg: Message) -> bytes:
     return json.dumps(body, allow_nan=False, separators=(",", ":")).encode()
 
 
+class _NonFinite(Exception):
+    pass
+
+
+def _no_constants(name: str):
+    raise _NonFinite(f"payload holds {name}, which is not JSON (numbers must be finite)")
+
+
 def decode(payload: bytes | bytearray | memoryview | str, *, kind: str | None = None, n_zones: int | None = None,
            site: str | None = None, building: str | None = None) -> Message:
     """Parse and validate one payload.
@@ -454,7 +462,9 @@ def decode(payload: bytes | bytearray | memoryview | str, *, kind: str | None = 
     """
     try:
         text = payload if isinstance(payload, str) else bytes(payload).decode("utf-8")
-        data = json.loads(text)
+        data = json.loads(text, parse_constant=_no_constants)
+    except _NonFinite as e:
+        raise MessageError(str(e)) from None
     except (UnicodeDecodeError, ValueError, RecursionError) as e:
         raise MessageError(f"payload is not UTF-8 JSON: {str(e)[:80]}") from None
     if not isinstance(data, dict):

@@ -279,7 +279,8 @@ def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", serve
         info = parse_key(f"{prefix}/config")
         keys = Keys(info.site, info.building)
         try:
-            for reply in node.session.get(keys.config, timeout=config_timeout_s):
+            for reply in node.session.get(keys.config, consolidation=zenoh.ConsolidationMode.NONE,
+                                          timeout=config_timeout_s):
                 if reply.ok is None:
                     continue
                 payload = reply.ok.payload.to_bytes()
@@ -310,7 +311,8 @@ def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", serve
             if info is None or info.kind in ("alive", "config"):
                 continue
             prefix = f"cotwin/{info.site}/{info.building}"
-            msg = node.decode(item)
+            zones = recorder.zone_names.get(prefix)  # known once the building's config is in
+            msg = node.decode(item, n_zones=len(zones) if zones else None)
             if msg is None:
                 recorder.rejected_payload(item.key, item.payload, node.counters.last_error.get(info.label, "invalid"))
                 continue

@@ -101,18 +101,23 @@ def replay(opts: ReplayOptions) -> dict:
     slot_s = 1800
     kinds = ("forecast", "truth", "measurement") if opts.truth else ("forecast", "measurement")
     for p in prefixes:
+        cfg = rec.config(p)
+        n = len(cfg.zone_names) if cfg is not None else None
         for kind in kinds:
             seen = set()
-            for slot, _t, text in rec.raw.get(f"{p}/{kind}", []):
-                if slot in seen:
+            for _slot, _t, text in rec.raw.get(f"{p}/{kind}", []):
+                try:
+                    m = decode(text, kind=kind, n_zones=n, building=p.split("/")[2])
+                except MessageError:
+                    continue  # the recorder took it, but it does not fit this building: not replayed
+                if m.slot in seen:
                     continue  # a slot recorded twice (e.g. a recording of a replay): publish it once
-                seen.add(slot)
-                plan.setdefault(slot, {}).setdefault(p, []).append((f"{p}/{kind}", text.encode()))
+                seen.add(m.slot)
+                plan.setdefault(m.slot, {}).setdefault(p, []).append((f"{p}/{kind}", text.encode()))
                 if kind == "measurement":
-                    m = decode(text, kind="measurement")
                     slot_s = m.slot_s
                     if m.final:
-                        finals[p].add(slot)
+                        finals[p].add(m.slot)
     old_commands = {p: {m.slot: m for m in rec.messages(f"{p}/command")} for p in prefixes}
     configs = {p: rec.configs.get(p) for p in prefixes}
     if opts.launch and not all(configs.values()) and not opts.scenario:

@@ -301,14 +301,14 @@ class NodeBase:
             pub = self._pubs[key] = self.session.declare_publisher(key)
         pub.put(msg if isinstance(msg, bytes) else encode(msg))
 
-    def decode(self, item: Received, kind: str | None = None):
+    def decode(self, item: Received, kind: str | None = None, n_zones: int | None = None):
         """Decode a received payload for this building; on failure count, log and return None."""
         info = parse_key(item.key)
         label = info.label if info else item.key
         self.counters.received[label] += 1
         want = kind or (info.kind if info else None)
         try:
-            return decode(item.payload, kind=want, n_zones=self.n_zones,
+            return decode(item.payload, kind=want, n_zones=n_zones or self.n_zones,
                           site=info.site if info else self.site,
                           building=info.building if info else self.building)
         except MessageError as e:
