@@ -35,7 +35,7 @@ PAPER_COLUMNS = (("power_kw", "hvac_power_mean_kw", "hvac_power_std_kw"),
 
 def run_train(agent: str = "ddpg", scenario: str = "kolkata-summer", episodes: int | None = None, seed: int = 1,
               out: str | None = None, preset: str = "default", algo: str | None = None, progress: bool = False,
-              test_days: int | None = None, empc_factory=None, **overrides) -> dict:
+              test_days: int | None = None, empc_factory=None, on_eval=None, **overrides) -> dict:
     """Train ``agent`` (ddpg, td3 or combo) and write the run folder ``out``; returns the summary dict
     (with the trained ``actor``). ``overrides``: hyperparameters by name, task fields as ``task_<name>``."""
     import importlib
@@ -52,7 +52,8 @@ def run_train(agent: str = "ddpg", scenario: str = "kolkata-summer", episodes: i
     if episodes is not None:
         over["episodes"] = episodes
     hp = alg.preset(preset, "combo" if task == "combo" else agent, seed=seed, scenario=scenario, **over)
-    return alg.train(hp, out, agent=agent, progress=progress, empc_factory=empc_factory, test_days=test_days)
+    return alg.train(hp, out, agent=agent, progress=progress, empc_factory=empc_factory, test_days=test_days,
+                     on_eval=on_eval)
 
 
 def _summary_public(s: dict) -> dict:

@@ -119,6 +119,10 @@ class TaskConfig:
     """combo paper reward: selling price ratio, u_t = sigma v_t. [-]"""
     empc_horizon: int = 12
     """combo: the eMPC's horizon. [slots]"""
+    battery_mode: str = "power"
+    """``power`` (the paper's: the action times the battery's power limit) or ``net_load`` (a discharge
+    action covers that share of the net load, estimated from the last slot's measured HVAC power and the
+    forecast load and PV, so the battery never discharges into the grid at the low selling price). [-]"""
     flow_deadband: float = 0.05
     """pure: share of the airflow action's range at each end that maps to exactly off / exactly full
     (tanh never reaches -1, so without it "off" would leak a few per cent of flow all night). [-]"""
@@ -126,9 +130,11 @@ class TaskConfig:
     def __post_init__(self) -> None:
         for name, allowed in (("task", ("pure", "combo")), ("layout", ("central", "zone")),
                               ("features", ("paper", "rich")), ("reward", ("paper", "env")),
-                              ("w_c_mode", ("absolute", "increment"))):
+                              ("w_c_mode", ("absolute", "increment")), ("battery_mode", ("power", "net_load"))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"task.{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if not 0.0 <= self.flow_deadband < 0.5:
+            raise ValueError(f"task.flow_deadband must be in [0, 0.5), got {self.flow_deadband}")
         if not 0.0 <= self.w_c_min < self.w_c_max <= 1.0:
             raise ValueError(f"task.w_c_min < w_c_max within [0, 1] required, got {self.w_c_min}, {self.w_c_max}")
 
@@ -237,10 +243,16 @@ class Task:
         """(agents,) rewards of the slot just stepped, already times ``reward_scale``."""
         raise NotImplementedError
 
-    def _battery_kw(self, a: float) -> float:
+    def _battery_kw(self, a: float, obs: Observation, fc: Forecast) -> float:
+        """Battery power [kW] (+ charging) of the battery action ``a`` in [-1, 1] (see ``battery_mode``)."""
         bt = self.params.battery
         a = float(np.clip(a, -1.0, 1.0))
-        return a * (bt.max_charge_kw if a >= 0 else bt.max_discharge_kw)
+        if a >= 0:
+            return a * bt.max_charge_kw
+        if self.cfg.battery_mode == "net_load" and obs.grid_available:
+            net = max(0.0, obs.hvac_kw + float(fc.non_hvac_kw[0]) - float(fc.pv_kw[0]))
+            return a * min(net, bt.max_discharge_kw)
+        return a * bt.max_discharge_kw
 
 
 class PureTask(Task):
@@ -309,7 +321,7 @@ class PureTask(Task):
         d = self.cfg.flow_deadband
         frac = np.clip((0.5 * (fa + 1.0) - d) / (1.0 - 2.0 * d), 0.0, 1.0)
         flow = self.flow_lo + frac * (self.flow_hi - self.flow_lo)
-        battery = self._battery_kw(bat)
+        battery = self._battery_kw(bat, obs, fc)
         dg = 0.0
         if not obs.grid_available:
             net = fc.non_hvac_kw[0] + expected_hvac_kw(obs, flow, self.params) - fc.pv_kw[0]
@@ -396,7 +408,7 @@ class ComboTask(Task):
         empc.set_weights(1.0 - w, w)
         sp = empc.act(obs, fc)
         flow = np.asarray(sp.flow_kg_s, float)
-        battery = self._battery_kw(a[0])
+        battery = self._battery_kw(a[0], obs, fc)
         dg = 0.0
         if not obs.grid_available:
             net = fc.non_hvac_kw[0] + expected_hvac_kw(obs, flow, self.params) - fc.pv_kw[0]

@@ -62,7 +62,7 @@ class RunFolder:
     actor in ``best/``)."""
 
     EPISODE_FIELDS = ("episode", "env_steps", "wall_s", "return", "cost_rs", "tdis_kh", "noise_sigma")
-    EVAL_FIELDS = ("episode", "env_steps", "wall_s", "val_cost_rs", "val_tdis_kh", "val_score")
+    EVAL_FIELDS = ("episode", "env_steps", "wall_s", "train_s", "val_cost_rs", "val_tdis_kh", "val_score")
 
     def __init__(self, path: str | Path | None):
         self.path = Path(path) if path else None
@@ -153,3 +153,31 @@ class RunFolder:
         fig.tight_layout()
         fig.savefig(self.path / "training_curve.png", dpi=110)
         plt.close(fig)
+
+
+#: KPIs a shipped checkpoint's test compares with what is recorded beside it
+CHECKED_KPIS = ("cost_rs", "tdis_kh", "hvac_energy_kwh", "temperature_mean_c", "paper_rmse_k", "battery_throughput_kwh")
+
+
+def record_checkpoint_kpis(folder: str | Path, agent: str, scenario: str = "kolkata-summer", check_days: int = 2,
+                           seed: int = 0, extra: dict | None = None) -> dict:
+    """Evaluate the checkpoint in ``folder`` as controller ``agent`` on the scenario's test days and write
+    ``kpis.json`` beside it: the KPIs on the first ``check_days`` test days (which the tests re-check) and
+    on all test days (the figures the docs quote)."""
+    from twin.kpi import compute_kpis
+    from twin.scenario import load_scenario
+    from twin.sim import simulate
+
+    from .base import make_controller
+
+    folder = Path(folder)
+    sc = load_scenario(scenario)
+    out = {"agent": agent, "scenario": scenario, "seed": seed, "checked_kpis": list(CHECKED_KPIS)}
+    for key, dates in (("check", list(sc.test_days)[:check_days]), ("test", list(sc.test_days))):
+        traj = simulate(sc, make_controller(agent, checkpoint=str(folder)), dates=dates, seed=seed)
+        k = compute_kpis(traj)
+        out[key] = {"dates": [d.isoformat() for d in dates], "kpis": k}
+    if extra:
+        out.update(extra)
+    (folder / "kpis.json").write_text(json.dumps(out, indent=2))
+    return out

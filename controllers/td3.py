@@ -162,7 +162,7 @@ def train(hp: Hyperparameters, out: str | None = None, *, agent: str = "ddpg", p
           empc_factory=None, on_eval=None, test_days: int | None = None) -> dict:
     """Train, write the run folder ``out`` (if given) and return a summary dict.
 
-    ``on_eval(summary_row, actor)`` is called after every validation evaluation (the benchmark uses it).
+    ``on_eval(row, actor, task_config)`` is called after every validation evaluation (the benchmark uses it).
     ``test_days``: evaluate the selected actor on that many test days at the end (None: all, 0: none).
     """
     from twin.scenario import load_scenario
@@ -205,7 +205,7 @@ def train(hp: Hyperparameters, out: str | None = None, *, agent: str = "ddpg", p
     task.reset(B, hp.seed) if hp.task.task == "combo" else task.reset(B)
     views = twin.reset(rng_env)
     obs = states_of(views)
-    episode, env_steps, updates = 0, 0, 0
+    episode, env_steps, updates, eval_s = 0, 0, 0, 0.0
     ret, cost, tdis = np.zeros(B), np.zeros(B), np.zeros(B)
     best = {"score": np.inf, "state": None, "episode": None, "kpis": None}
     next_eval = hp.eval_every
@@ -247,19 +247,22 @@ def train(hp: Hyperparameters, out: str | None = None, *, agent: str = "ddpg", p
                 recent = [r["return"] for r in run.episodes[-50:]]
                 bar.update(min(B, hp.episodes - bar.n))
                 bar.set_postfix({"return": f"{run.episodes[-1]['return']:.0f}", "recent": f"{np.mean(recent):.0f}",
-                                 "steps/s": f"{env_steps / run.wall_s():.0f}"})
+                                 "steps/s": f"{env_steps / (run.wall_s() - eval_s):.0f}"})
             if val_dates and (episode >= next_eval or episode >= hp.episodes):
                 next_eval += hp.eval_every
+                t_eval = run.wall_s()
                 kpis, _ = evaluate_actor(actor, hp.task, sc, val_dates, seed=hp.seed, name=agent,
                                          empc_factory=empc_factory)
                 s = score(kpis, hp.task.comfort_weight_rs_per_kh)
                 row = {"episode": episode, "env_steps": env_steps, "wall_s": run.wall_s(),
+                       "train_s": t_eval - eval_s,
                        "val_cost_rs": kpis["cost_rs"], "val_tdis_kh": kpis["tdis_kh"], "val_score": s}
                 run.evaluation(row)
                 if s < best["score"]:
                     best = {"score": s, "state": copy.deepcopy(actor.state_dict()), "episode": episode, "kpis": kpis}
                 if on_eval is not None:
-                    on_eval(row, actor)
+                    on_eval(row, actor, hp.task)
+                eval_s += run.wall_s() - t_eval
         else:
             obs = next_obs
 
@@ -302,7 +305,9 @@ def train(hp: Hyperparameters, out: str | None = None, *, agent: str = "ddpg", p
     run.save_actor(actor, config)
     summary = {"agent": agent, "algorithm": ALGORITHM, "seed": hp.seed, "scenario": hp.scenario,
                "episodes": episode, "env_steps": env_steps, "updates": updates, "wall_s": run.wall_s(),
-               "env_steps_per_s": env_steps / run.wall_s(), "selected_episode": best["episode"] or episode,
+               "train_s": run.wall_s() - eval_s, "eval_s": eval_s,
+               "env_steps_per_s": env_steps / (run.wall_s() - eval_s),
+               "selected_episode": best["episode"] or episode,
                "validation_kpis": best["kpis"], "validation_dates": [d.isoformat() for d in val_dates]}
     if test_days is None or test_days > 0:
         dates = list(sc.test_days)[: test_days or None]

@@ -1,0 +1,73 @@
+"""cotwin compare and cotwin train: the importable functions and the command line, with tiny budgets."""
+
+import json
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from bridge.cli import main
+from bridge.learn_commands import format_paper_table, paper_table, run_compare, run_train
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ckpt") / "ddpg"
+    run_train("ddpg", episodes=2, seed=0, out=str(out), num_envs=2, learning_starts=48, batch_size=16, hidden=16,
+              validation_days=0, test_days=0)
+    return out
+
+
+def test_compare_writes_tables_and_figures_and_lists_missing(tmp_path, tiny_checkpoint):
+    res = run_compare("kolkata-summer", "rule,ddpg,no-such", days=1, out=str(tmp_path),
+                      options={"ddpg": {"checkpoint": str(tiny_checkpoint)}})
+    assert list(res["kpis"]) == ["rule", "ddpg"]
+    assert "no-such" in res["missing"]
+    assert res["dates"] == ["2024-05-20"]
+    for name in ("paper_table.md", "paper_table.csv", "kpis.md", "kpis.csv", "compare.json", "temperatures.png",
+                 "rmse_chunks.png", "power.png"):
+        assert (tmp_path / name).exists(), name
+    rows = res["paper_table"]
+    k = res["kpis"]["rule"]
+    assert rows[0]["controller"] == "rule"
+    assert_allclose([rows[0]["power_kw_mean"], rows[0]["temperature_c_std"], rows[0]["rmse_k_mean"]],
+                    [k["hvac_power_mean_kw"], k["temperature_std_c"], k["paper_rmse_k"]])
+    assert res["cost_ratio_to_oracle"]["rule"] is None  # no oracle in this run
+    text = format_paper_table(rows)
+    assert "mean" in text and "standard deviation" in text and "ddpg" in text
+    csv_lines = (tmp_path / "kpis.csv").read_text().splitlines()
+    assert csv_lines[0].startswith("controller,cost_rs,tdis_kh") and len(csv_lines) == 3
+
+
+def test_paper_table_columns():
+    kp = {"oracle": {"cost_rs": 100.0, "hvac_power_mean_kw": 1.0, "hvac_power_std_kw": 0.1, "temperature_mean_c": 24.0,
+                     "temperature_std_c": 1.0, "paper_rmse_k": 0.5, "paper_rmse_std_k": 0.2}}
+    assert paper_table(kp)[0]["rmse_k_std"] == 0.2
+
+
+def test_compare_on_the_paper_scenario():
+    res = run_compare("paper", "rule", days=1)
+    assert res["dates"] == ["2024-05-15"] and np.isfinite(res["kpis"]["rule"]["paper_rmse_k"])
+
+
+def test_cli_compare_json(capsys, tiny_checkpoint):
+    rc = main(["compare", "--controllers", "rule,ddpg", "--days", "1", "--json", "--checkpoint",
+               f"ddpg={tiny_checkpoint}"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out["kpis"]) == {"rule", "ddpg"} and out["paper_table"][1]["controller"] == "ddpg"
+    assert main(["compare", "--controllers", "rule", "--days", "1", "--checkpoint", "bad"]) == 2
+
+
+def test_cli_train_json_and_table(tmp_path, capsys):
+    rc = main(["train", "--agent", "td3", "--episodes", "2", "--num-envs", "2", "--seed", "4", "--out",
+               str(tmp_path / "run"), "--json", "--test-days", "1", "--validation-days", "1"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["agent"] == "td3" and out["episodes"] == 2 and out["test_kpis"]["slots"] == 48
+    assert (tmp_path / "run" / "training_curve.png").exists()
+    rc = main(["train", "--agent", "ddpg", "--episodes", "2", "--num-envs", "2", "--test-days", "0",
+               "--validation-days", "0", "--layout", "zone", "--features", "paper"])
+    assert rc == 0
+    assert "env steps/s" in capsys.readouterr().out
+    assert main(["train", "--agent", "ddpg", "--episodes", "0"]) == 2  # bad input: one line, no traceback

@@ -1,0 +1,49 @@
+"""Each shipped checkpoint still evaluates to the KPIs recorded beside it (controllers/checkpoints/)."""
+
+import datetime as dt
+import json
+from pathlib import Path
+
+import pytest
+from numpy.testing import assert_allclose
+
+from controllers.base import make_controller
+from controllers.drl import CHECKPOINTS
+from twin.kpi import compute_kpis
+from twin.scenario import load_scenario
+from twin.sim import simulate
+
+FOLDERS = sorted(p.parent for p in CHECKPOINTS.glob("*/*/kpis.json"))
+
+
+def _mpc_available() -> bool:
+    try:
+        import controllers.mpc  # noqa: F401
+    except ModuleNotFoundError:
+        return False
+    return True
+
+
+def test_default_scenario_ships_the_three_agents():
+    names = {p.name for p in FOLDERS if p.parent.name == "kolkata-summer"}
+    assert {"ddpg", "td3", "combo"} <= names, names
+
+
+@pytest.mark.parametrize("folder", FOLDERS, ids=[f"{p.parent.name}/{p.name}" for p in FOLDERS])
+def test_shipped_checkpoint_reproduces_its_recorded_kpis(folder: Path):
+    rec = json.loads((folder / "kpis.json").read_text())
+    if rec["agent"] == "combo" and not _mpc_available():
+        pytest.skip("combo needs controllers.mpc (the eMPC)")
+    sc = load_scenario(rec["scenario"])
+    dates = [dt.date.fromisoformat(d) for d in rec["check"]["dates"]]
+    ctrl = make_controller(rec["agent"], checkpoint=str(folder))
+    kpis = compute_kpis(simulate(sc, ctrl, dates=dates, seed=rec["seed"]))
+    for name in rec["checked_kpis"]:
+        assert_allclose(kpis[name], rec["check"]["kpis"][name], rtol=1e-6, atol=1e-6, err_msg=name)
+
+
+def test_shipped_checkpoints_load_by_name():
+    for agent in ("ddpg", "td3"):
+        ctrl = make_controller(agent)
+        ctrl.reset(load_scenario("kolkata-summer"), 0)
+        assert ctrl.actor is not None
