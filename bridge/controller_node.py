@@ -49,13 +49,14 @@ def build_controller(name: str, **options):
 
 
 class _Slot:
-    __slots__ = ("m", "f", "e", "t_ready")
+    __slots__ = ("m", "f", "e", "t_ready", "t_m")
 
     def __init__(self):
         self.m: Measurement | None = None
         self.f: ForecastMsg | None = None
         self.e: Estimate | None = None
         self.t_ready: float | None = None
+        self.t_m: float | None = None  # arrival of the measurement
 
 
 def run_controller(*, site: str, building: str, controller: str = "rule", options: dict | None = None, seed: int = 0,
@@ -74,6 +75,7 @@ def run_controller(*, site: str, building: str, controller: str = "rule", option
         node.subscribe(keys.forecast)
         if source == "estimate":
             node.subscribe(keys.estimate)
+        node.declare(keys.command, keys.diagnostics(node.role))
         if sc is None:
             sc, _ = fetch_scenario(node, config_timeout_s)
         node.n_zones = sc.n_zones
@@ -107,6 +109,7 @@ def run_controller(*, site: str, building: str, controller: str = "rule", option
                         slot = pending.setdefault(msg.slot, _Slot())
                         if isinstance(msg, Measurement):
                             slot.m = msg
+                            slot.t_m = item.t_wall
                         elif isinstance(msg, ForecastMsg):
                             slot.f = msg
                         else:
@@ -167,9 +170,10 @@ def act(node: NodeBase, ctrl, name: str, s: _Slot, use_estimate: bool, filler: R
     cmd = CommandMsg(**hdr, flow_kg_s=[max(float(x), 0.0) for x in flow], battery_kw=float(sp.battery_kw),
                      dg_kw=max(float(sp.dg_kw), 0.0), controller=name, act_ms=act_ms,
                      source="estimate" if use_estimate else "measurement")
-    node.put(node.keys.command, encode(cmd))
+    t_sent = node.put(node.keys.command, encode(cmd))
+    handle_ms = (t_sent - s.t_m) * 1e3 if s.t_m is not None else None
     stats["commands"] += 1
     stats["from_estimate" if use_estimate else "from_measurement"] += 1
     stats["act_ms_max"] = max(stats["act_ms_max"], act_ms)
-    node.publish_diagnostics(hdr, act_ms=act_ms, status=status, controller=name, source=cmd.source,
+    node.publish_diagnostics(hdr, act_ms=act_ms, handle_ms=handle_ms, status=status, controller=name, source=cmd.source,
                              diagnostics=jsonable(getattr(ctrl, "diagnostics", {}) or {}))

@@ -115,6 +115,7 @@ def run_estimator(*, site: str, building: str, estimator: str = "kalman", scenar
         keys = node.keys
         node.subscribe(keys.measurement)
         node.subscribe(keys.forecast)
+        node.declare(keys.estimate, keys.diagnostics(node.role))
         if sc is None:
             sc, _ = fetch_scenario(node, config_timeout_s)
         node.n_zones = sc.n_zones

@@ -70,6 +70,8 @@ class RunOptions:
     start_timeout_s: float = 90.0
     verbose: bool = True
     """Children log at INFO level into their log files."""
+    keep_samples: bool = False
+    """Keep the twins' per-slot latency samples in the result (benchmarks)."""
 
     def __post_init__(self) -> None:
         if self.estimator not in ESTIMATOR_CHOICES:
@@ -353,8 +355,9 @@ def run(opts: RunOptions) -> dict:
                 result["buildings"][b] = {"error": f"twin {b} exited with {twin_rc[b]}", "log": p.log_tail()}
                 continue
             s = json.loads(path.read_text())
-            s.pop("latency_samples_ms", None)
-            s.pop("transport_samples_ms", None)
+            if not opts.keep_samples:
+                s.pop("latency_samples_ms", None)
+                s.pop("transport_samples_ms", None)
             result["buildings"][b] = s
             complete &= bool(s.get("complete"))
         result["complete"] = complete

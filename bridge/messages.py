@@ -75,11 +75,18 @@ def _short(x) -> str:
     return s if len(s) <= 40 else s[:37] + "..."
 
 
+_NUMBER_TYPES = (float, int)
+
+
 def _vector(x, name: str, spec: _Spec, length: int | None) -> list:
     if not isinstance(x, list):
         raise MessageError(f"{name} must be a list, got {type(x).__name__} {_short(x)}")
     if length is not None and len(x) != length:
         raise MessageError(f"{name} must hold {length} values, got {len(x)}")
+    if x and all(type(v) in _NUMBER_TYPES for v in x):  # fast path: plain numbers (JSON has no NaN literal)
+        lo, hi = min(x), max(x)
+        if math.isfinite(lo) and math.isfinite(hi) and spec.lo <= lo and hi <= spec.hi:
+            return [float(v) for v in x]
     item = _Spec("float", spec.lo, spec.hi, False, spec.null_items)
     return [_num(v, f"{name}[{i}]", item) for i, v in enumerate(x)]
 

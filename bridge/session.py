@@ -295,11 +295,19 @@ class NodeBase:
     def subscribe(self, keyexpr: str) -> None:
         self._subs.append(self.session.declare_subscriber(keyexpr, self.inbox.callback))
 
-    def put(self, key: str, msg: Message | bytes) -> None:
-        pub = self._pubs.get(key)
-        if pub is None:
-            pub = self._pubs[key] = self.session.declare_publisher(key)
-        pub.put(msg if isinstance(msg, bytes) else encode(msg))
+    def declare(self, *keys: str) -> None:
+        """Declare publishers ahead of the first put (so that the first slot does not pay for it)."""
+        for key in keys:
+            if key not in self._pubs:
+                self._pubs[key] = self.session.declare_publisher(key)
+
+    def put(self, key: str, msg: Message | bytes) -> float:
+        """Publish; returns time.perf_counter() just before the payload was handed to Zenoh."""
+        self.declare(key)
+        payload = msg if isinstance(msg, bytes) else encode(msg)
+        t = time.perf_counter()
+        self._pubs[key].put(payload)
+        return t
 
     def decode(self, item: Received, kind: str | None = None, n_zones: int | None = None):
         """Decode a received payload for this building; on failure count, log and return None."""

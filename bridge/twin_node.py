@@ -242,10 +242,10 @@ class _Twin:
         node.put(keys.truth, self.truth(index, outdoor))
         self.published["truth"] += 1
         meas = self.measurement(index, obs, fallback)
-        node.put(keys.measurement, meas)
+        t_sent = node.put(keys.measurement, meas)
         self.published["measurement"] += 1
         node.last_header = self.header(index)
-        return meas
+        return meas, t_sent
 
     # -- what comes in
     def wait_command(self, index: int, t_pub: float, slot_end: float | None):
@@ -284,6 +284,7 @@ class _Twin:
         opts, node, sim = self.opts, self.node, self.sim
         keys = node.keys
         node.subscribe(keys.command)
+        node.declare(keys.forecast, keys.truth, keys.measurement, keys.diagnostics(node.role))
         cfg = encode(config_message(self.scenario, self.header(0), self.dates, opts.horizon, opts.clock))
 
         def answer(query):
@@ -308,8 +309,7 @@ class _Twin:
             t0 = time.perf_counter()
             index = sim.index
             obs = sim.observe()
-            meas = self.publish_slot(index, obs, fallback)
-            t_pub = time.perf_counter()
+            meas, t_pub = self.publish_slot(index, obs, fallback)
             slot_end = t_start + (index + 1) * period if period else None
             cmd, t_cmd = self.wait_command(index, t_pub, slot_end)
             if cmd is not None:
