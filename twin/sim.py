@@ -156,6 +156,8 @@ def simulate(scenario: Scenario, controller, *, dates: Sequence[dt.date] | None 
     world = World(scenario)
     sim = Simulator(scenario, run, world=world, forecaster=Forecaster(world, error=forecast_error, seed=None),
                     meta=dict(controller=getattr(controller, "name", type(controller).__name__), seed=seed))
+    if hasattr(controller, "prepare"):
+        controller.prepare(run)  # controllers that plan over the whole run (the oracle)
     controller.reset(scenario, seed)
     h = horizon or getattr(controller, "horizon", None) or sim.slots_per_day
     while not sim.done:

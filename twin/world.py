@@ -122,15 +122,19 @@ class World:
         sol = solar_gains_kw(weather, bld)
         poa = plane_of_array_irradiance_w_m2(weather, p.pv.tilt_deg, p.pv.azimuth_deg)
         derate = p.pv.temperature_coefficient_per_k != 0
-        pv = pv_power_kw(poa, area_m2=p.pv.area_m2, panel_yield=p.pv.panel_yield,
-                         performance_ratio=p.pv.performance_ratio,
-                         temperature_c=outdoor if derate else None,
-                         temperature_coefficient_per_k=p.pv.temperature_coefficient_per_k, noct_c=p.pv.noct_c)
+        if p.pv.area_m2 > 0 and p.pv.panel_yield > 0 and p.pv.performance_ratio > 0:
+            pv = pv_power_kw(poa, area_m2=p.pv.area_m2, panel_yield=p.pv.panel_yield,
+                             performance_ratio=p.pv.performance_ratio,
+                             temperature_c=outdoor if derate else None,
+                             temperature_coefficient_per_k=p.pv.temperature_coefficient_per_k, noct_c=p.pv.noct_c)
+        else:  # a site without PV
+            pv = np.zeros_like(poa)
         gains, occ, nh = internal_loads(date, hours, bld.floor_area_m2, sc.loads, p.base_load_kw, realised=True)
         gains_nom, _, nh_nom = internal_loads(date, hours, bld.floor_area_m2, sc.loads, p.base_load_kw,
                                               realised=False)
+        flat = sc.price.flat_rs_per_kwh if sc.price.source == "flat" else None
         price = price_profile_rs_per_kwh(sc.price.source, [date], slot_s=p.slot_s, seed=sc.price.seed,
-                                         flat_rs_per_kwh=sc.price.flat_rs_per_kwh if sc.price.source == "flat" else None)[0]
+                                         flat_rs_per_kwh=flat)[0]
         slots = p.slots_per_day
         slot_h = p.slot_s / 3600.0
         start = np.arange(slots) * slot_h

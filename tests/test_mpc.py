@@ -1,0 +1,231 @@
+"""The model-based supervisors: against theory (LQR), against an independent solver (cvxpy), against the
+plant, and in closed loop."""
+
+import casadi as ca
+import numpy as np
+import pytest
+import scipy.linalg
+from numpy.testing import assert_allclose
+
+from controllers.mpc import HvacEmpc, IntegratedMpc, MpcModel, Oracle, _Problem, flows_from_cooling
+from controllers.rule import RuleBasedController
+from twin.kpi import compute_kpis
+from twin.plant import Command, PlantState, step_slot
+from twin.scenario import load_scenario
+from twin.sim import Simulator, simulate
+from twin.world import World
+
+
+@pytest.fixture(scope="module")
+def model(summer):
+    return MpcModel.from_params(summer.params)
+
+
+def test_slot_model_matches_the_plant(summer, model):
+    """The MPC's exact flow-free transition with Q = c_p m (T_avg - T_c) reproduces the plant's slot."""
+    p = summer.params
+    world = World(summer)
+    d = summer.test_days[0]
+    rng = np.random.default_rng(0)
+    for k in (10, 24, 30):
+        inp = world.slot_inputs([d], [k])
+        t0 = rng.uniform(23, 29, 7)
+        flow = rng.uniform(0, 1, 7) * p.hvac.flow_hi
+        nxt, res = step_slot(p, PlantState(t0[None], np.array([0.5]), np.array([0.0])),
+                             Command(flow[None], np.zeros(1), np.zeros(1)), inp)
+        q = model.cp * flow * (res.zone_temperature_mean_c[0] - model.t_coil)
+        pred = model.predict(t0, q[None], [inp.outdoor_c[0].mean()], inp.gains_kw[0].mean(axis=0)[None])
+        assert np.max(np.abs(pred[1] - nxt.zone_temperature_c[0])) < 0.05
+        # and the airflow that delivers that cooling is the one applied
+        assert_allclose(flows_from_cooling(q, res.zone_temperature_mean_c[0], model), flow, rtol=1e-9)
+
+
+def test_unconstrained_lq_first_move_equals_lqr(summer):
+    """No active constraint, quadratic tracking and input costs: the first move's feedback is the LQR gain."""
+    sc = summer.with_overrides(hvac={"max_flow_kg_s": 50.0})
+    m = MpcModel.from_params(sc.params)
+    H, tw, rw = 96, 0.5, 0.05
+    prob = _Problem(m, H, integrated=False, solver="piqp", comfort="tracking", steps=[1] * H, smooth_weight=0.0,
+                    input_weight=rw, tracking_weight=tw)
+    n = m.n
+    base = {"d": np.zeros(n), "tout": np.full(H, 32.0), "gains": np.full((H, n), 1.0), "lower": np.full(H, -100.0),
+            "upper": np.full(H, 100.0), "w_e": 0.0, "w_c": 1.0, "tset": 22.0}
+    tref, mref, qref = np.full((n, H), 25.0), np.full(H, 1.0), np.zeros((n, H))
+    xa = np.full(n, 26.0) + np.linspace(0, 1, n)
+    xb = xa + np.linspace(1.0, -0.5, n)
+    ra = prob.solve(dict(base, t0=xa), tref, mref, qref)
+    rb = prob.solve(dict(base, t0=xb), tref, mref, qref)
+    assert ra.ok and rb.ok
+    assert ra.x["Q"].min() > 0.1 and rb.x["Q"].min() > 0.1  # the bound Q >= 0 is not active
+    dth = m.dt_s / 3600.0
+    qw = np.diag(2.0 * tw * prob.cr * dth)
+    a, b = m.phi, -m.bq
+    p = scipy.linalg.solve_discrete_are(a, b, qw, rw * np.eye(n))
+    k = np.linalg.solve(rw * np.eye(n) + b.T @ p @ b, b.T @ p @ a)
+    assert_allclose(ra.x["Q"][:, 0] - rb.x["Q"][:, 0], -k @ (xa - xb), rtol=1e-4, atol=1e-5)
+
+
+def test_convex_instance_matches_cvxpy(summer, model):
+    """With the reference plan fixed the integrated problem is a convex QP; cvxpy, given the same
+    equations written out independently, finds the same optimum."""
+    cp_ = pytest.importorskip("cvxpy")
+    p = summer.params
+    bt, ds, gr = p.battery, p.diesel, p.grid
+    H, n = 6, model.n
+    world = World(summer)
+    truth = world.horizon(summer.test_days[0], 34, H)  # evening: sun setting, dear prices
+    rng = np.random.default_rng(3)
+    data = {"t0": rng.uniform(24, 26, n), "e0": 0.6 * bt.capacity_kwh, "p0": 0.0, "d": rng.normal(0, 0.2, n),
+            "tout": truth["outdoor_c"], "gains": truth["solar_gains_kw"] + truth["internal_gains_nominal_kw"],
+            "pv": truth["pv_kw"], "non_hvac": truth["non_hvac_nominal_kw"], "price": truth["price_rs_per_kwh"],
+            "sell": truth["sell_price_rs_per_kwh"], "grid": np.array([1, 1, 0, 0, 1, 1.0]),
+            "lower": np.full(H, 21.0), "upper": np.full(H, 24.5), "eterm": 3.0, "tset": 24.0}
+    tref = rng.uniform(23, 26, (n, H))
+    mref = rng.uniform(0.5, 2.0, H)
+    qref = rng.uniform(0.5, 3.0, (n, H))
+    prob = _Problem(model, H, integrated=True, solver="piqp", steps=[1] * H)
+    res = prob.solve(data, tref, mref, qref)
+    assert res.ok, res.status
+
+    dth = model.dt_s / 3600.0
+    T, Q = cp_.Variable((n, H + 1)), cp_.Variable((n, H), nonneg=True)
+    shi, slo = cp_.Variable((n, H), nonneg=True), cp_.Variable((n, H), nonneg=True)
+    pch, pdis = cp_.Variable(H, nonneg=True), cp_.Variable(H, nonneg=True)
+    E, u, P = cp_.Variable(H + 1), cp_.Variable(H, nonneg=True), cp_.Variable(H + 1)
+    imp, exp, curt, shed = (cp_.Variable(H, nonneg=True) for _ in range(4))
+    a = np.exp(-model.dt_s / ds.lag_s)
+    beta = ds.lag_s / model.dt_s * (1 - a)
+    decay = (1 - bt.self_discharge_per_h) ** dth
+    fuel = ds.fuel_price_rs_per_l * (ds.fuel_slope_l_per_kwh + ds.fuel_intercept_l_per_h_per_kw)
+    cons = [T[:, 0] == data["t0"], E[0] == data["e0"], P[0] == data["p0"], pch <= bt.max_charge_kw,
+            pdis <= bt.max_discharge_kw, E[1:] >= bt.soc_min * bt.capacity_kwh, E[1:] <= bt.soc_max * bt.capacity_kwh,
+            u <= ds.rated_kw, imp <= gr.import_limit_kw * data["grid"], exp <= gr.export_limit_kw * data["grid"],
+            curt <= data["pv"]]
+    cost = 0
+    for k in range(H):
+        ext = model.ua * data["tout"][k] + data["gains"][k] + data["d"] - Q[:, k]
+        cons.append(T[:, k + 1] == model.phi @ T[:, k] + model.bq @ ext)
+        cons += [T[:, k + 1] - shi[:, k] <= data["upper"][k], T[:, k + 1] + slo[:, k] >= data["lower"][k]]
+        tav = 0.5 * (T[:, k] + T[:, k + 1])
+        cons.append(Q[:, k] <= model.cp * cp_.multiply(model.flow_hi, tav - model.t_coil))
+        dref = tref[:, k] - model.t_coil
+        mk = cp_.sum(cp_.multiply(1 / dref, Q[:, k]) - cp_.multiply(qref[:, k] / dref**2, tav - tref[:, k])) / model.cp
+        fan = model.kf * (2 * mref[k] * mk - mref[k] ** 2)
+        oa = model.oa * model.cp * mk * (data["tout"][k] - model.t_coil)
+        chil = ((1 - model.oa) * cp_.sum(Q[:, k]) + oa) / model.cop
+        cons.append(E[k + 1] == decay * E[k] + bt.charge_efficiency * pch[k] * dth
+                    - pdis[k] * dth / bt.discharge_efficiency)
+        cons.append(P[k + 1] == u[k] + (P[k] - u[k]) * a)
+        dgm = u[k] + (P[k] - u[k]) * beta
+        cons.append(imp[k] - exp[k] - curt[k] + dgm + pdis[k] - pch[k] + shed[k] - fan - chil
+                    == data["non_hvac"][k] - data["pv"][k])
+        viol = shi[:, k] + slo[:, k]
+        mq = cp_.sum(cp_.multiply(1 / dref, Q[:, k])) / model.cp
+        mq_ref = float(np.sum(qref[:, k] / dref)) / model.cp
+        cost += (data["price"][k] * imp[k] - data["sell"][k] * exp[k] + fuel * dgm + 200 * shed[k]
+                 + 0.05 * (pch[k] + pdis[k]) + 50 * cp_.sum(viol) + 20 * cp_.sum_squares(viol)
+                 + data["price"][k] * model.kf * cp_.square(mq - mq_ref)) * dth
+    cost += -data["eterm"] * E[H] + 1e-3 * cp_.sum_squares(Q[:, 1:] - Q[:, :-1])
+    ref = cp_.Problem(cp_.Minimize(cost), cons)
+    ref.solve(solver=cp_.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+    assert ref.status == "optimal"
+    assert_allclose(res.objective, ref.value, rtol=1e-6, atol=1e-5)
+    assert_allclose(res.x["imp"], imp.value, atol=1e-3)
+    assert_allclose(res.x["Q"][:, 0], Q.value[:, 0], atol=1e-3)
+    assert_allclose(res.x["pch"] - res.x["pdis"], pch.value - pdis.value, atol=1e-3)
+
+
+def test_closed_loop_mpc_beats_rule_and_nears_oracle(summer):
+    days = summer.test_days[:2]
+    rule = compute_kpis(simulate(summer, RuleBasedController(), dates=days))
+    mpc_traj = simulate(summer, IntegratedMpc(), dates=days)
+    mpc = compute_kpis(mpc_traj)
+    oracle = compute_kpis(simulate(summer, Oracle(), dates=days))
+    assert mpc["cost_rs"] < rule["cost_rs"]
+    assert mpc["tdis_kh"] <= rule["tdis_kh"]
+    assert oracle["cost_rs"] <= mpc["cost_rs"] * 1.001
+    assert mpc["cost_rs"] <= oracle["cost_rs"] * 1.05
+    # every command the MPC sent was within the plant's limits
+    assert np.max(np.abs(mpc_traj["battery_limit_clip_kw"])) < 0.5
+    assert np.max(np.abs(mpc_traj.zones("flow_clip_kg_s"))) == 0.0
+    assert set(mpc_traj["ctrl_status"]) == {"solved"}
+
+
+def test_flat_price_without_comfort_pressure_leaves_the_battery_alone(summer):
+    """Flat price, no PV, a band nothing can leave: nothing to gain from the battery or the HVAC."""
+    sc = summer.with_overrides(price={"source": "flat", "flat_rs_per_kwh": 6.0}, pv={"area_m2": 0.0},
+                               comfort={"occupied_c": [0.0, 100.0], "unoccupied_c": [0.0, 100.0]},
+                               initial={"soc": 0.05})
+    traj = simulate(sc, IntegratedMpc(), days=1)
+    k = compute_kpis(traj)
+    assert k["battery_throughput_kwh"] < 0.1  # (self-discharge at the floor needs a trickle)
+    assert k["hvac_energy_kwh"] < 0.1
+    # with energy in store it is used, never bought back
+    sc2 = sc.with_overrides(initial={"soc": 0.5})
+    traj2 = simulate(sc2, IntegratedMpc(), days=1)
+    assert np.sum(traj2["battery_charge_kw"]) * 0.5 < 0.1
+
+
+def test_outage_serves_everything_it_can():
+    sc = load_scenario("kolkata-outage")
+    days = [d for d in sc.test_days if any(o.date == d for o in sc.outages)][:1]
+    traj = simulate(sc, IntegratedMpc(), dates=days)
+    k = compute_kpis(traj)
+    islanded = ~traj["grid_available"].astype(bool)
+    assert islanded.sum() >= 4
+    assert k["unserved_kwh"] < 1e-6
+    assert np.all(traj["grid_import_kw"][islanded] == 0)
+
+
+def test_empc_weights_change_without_rebuild(summer):
+    sim = Simulator(summer, summer.test_days[:1])
+    empc = HvacEmpc()
+    empc.reset(summer, 0)
+    for _ in range(20):  # to mid-morning, when cooling matters
+        sim.step(RuleBasedController.safe_setpoints(empc, sim.observe()))
+    obs, fc = sim.observe(), sim.forecast(empc.horizon)
+    problem = empc.problem
+    empc.set_weights(0.9, 0.1)
+    lean = empc.airflows(obs, fc).sum()
+    empc.plan = None
+    empc.set_weights(0.1, 0.9)
+    keen = empc.airflows(obs, fc).sum()
+    assert empc.problem is problem
+    assert keen > lean
+    with pytest.raises(ValueError, match="empc: w_c must be in"):
+        empc.set_weights(0.5, 1.5)
+
+
+def test_criticality_objective_solves(summer):
+    sim = Simulator(summer, summer.test_days[:1])
+    empc = HvacEmpc(comfort="criticality", horizon=6)
+    empc.reset(summer, 0)
+    sp = empc.act(sim.observe(), sim.forecast(6))
+    assert empc.problem.solver == "ipopt"
+    assert np.all(np.isfinite(sp.flow_kg_s))
+    assert empc.diagnostics["status"] == "Solve_Succeeded"
+
+
+def test_failed_solve_falls_back_and_the_loop_goes_on(summer):
+    mpc = IntegratedMpc(horizon=12)
+    mpc.reset(summer, 0)
+    sim = Simulator(summer, summer.test_days[:1])
+    sim.step(mpc.act(sim.observe(), sim.forecast(12)))
+    # a real solver that cannot finish: one PIQP iteration
+    prob = mpc.problem
+    qp = {"x": prob.x, "p": prob.p, "f": prob.f, "g": prob.g}
+    prob.solver_fn = ca.qpsol("short", "piqp", qp, {"error_on_fail": False, "piqp": {"max_iter": 1}})
+    for _ in range(3):
+        sp = mpc.act(sim.observe(), sim.forecast(12))
+        sim.step(sp)
+        assert mpc.diagnostics["fallback"] in ("previous plan", "rule")
+        assert "max iter" in mpc.diagnostics["status"]
+    assert mpc.fallbacks == 3
+    assert np.all(np.isfinite(sp.flow_kg_s))
+
+
+def test_bad_options_are_named():
+    with pytest.raises(ValueError, match="mpc: horizon must be >= 2"):
+        IntegratedMpc(horizon=1)
+    with pytest.raises(ValueError, match="solver must be 'piqp' or 'ipopt'"):
+        IntegratedMpc(solver="gurobi")
