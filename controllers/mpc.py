@@ -13,7 +13,8 @@ M = sum_i Q_i / (c_p (T_ref,i - T_c)). What remains nonlinear is the reference t
 those two places. The fast solver handles it by sequential convex programming in real-time-iteration
 form: each slot solves one convex QP (PIQP, bundled with CasADi) with T_ref taken from the previous
 slot's plan, shifted, and the fan linearised at that plan's airflow with a proximal term, and iterates
-again only when the new plan moves T_ref by more than ``scp_tol_k``. ``solver="ipopt"`` solves the same
+again (``scp_max_iter`` > 1) until the first move and the linearised airflow settle (``scp_tol``); the
+default is one QP per slot. ``solver="ipopt"`` solves the same
 problem exactly (T_ref the decision temperatures, fan exactly quadratic) with IPOPT and exact Hessians:
 the reference that ``benchmarks/bench_mpc.py`` compares the fast solver against.
 
@@ -437,7 +438,7 @@ class _MpcBase(Controller):
 
     horizon = 48
 
-    def __init__(self, horizon: int = 48, solver: str = "piqp", scp_max_iter: int = 3, scp_tol: float = 0.05,
+    def __init__(self, horizon: int = 48, solver: str = "piqp", scp_max_iter: int = 1, scp_tol: float = 0.05,
                  comfort_weight_rs_per_kh: float = 50.0, comfort: str | None = None, observer_gain: float = 0.5):
         super().__init__()
         if horizon < 2:

@@ -1,0 +1,89 @@
+"""Solve time and closed-loop quality of the integrated economic MPC.
+
+For horizons H = 12, 24 and 48 slots, the fast MPC runs in closed loop on the first test days of
+``kolkata-summer`` in two forms: ``rti``, one convex QP per slot (PIQP) linearised at the previous slot's
+plan (real-time iteration, the default), and ``scp3``, up to three sequential QPs per slot until the
+linearised airflow terms settle; the same problems solved exactly (the bilinear airflow terms
+and the quadratic fan as they are) by IPOPT with exact Hessians to tol 1e-10 run on the same days.
+Reported: median and p95 of the controller's whole step (data, all SCP iterations, solver, checks) and
+of the solver calls alone, and the closed-loop cost and discomfort of both.
+
+    python benchmarks/bench_mpc.py [--days 2] [--horizons 12,24,48] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from controllers.mpc import IntegratedMpc
+from twin.kpi import compute_kpis
+from twin.scenario import load_scenario
+from twin.sim import simulate
+
+
+def run(sc, days, horizon, solver, scp_max_iter=None):
+    kw = {} if scp_max_iter is None else {"scp_max_iter": scp_max_iter}
+    ctrl = IntegratedMpc(horizon=horizon, solver=solver, **kw)
+    t0 = time.perf_counter()
+    traj = simulate(sc, ctrl, days=days)
+    wall = time.perf_counter() - t0
+    k = compute_kpis(traj)
+    act = np.asarray(traj["ctrl_act_ms"], float)
+    solve = np.asarray(traj["ctrl_solve_ms"], float)
+    label = solver if solver == "ipopt" else ("rti" if ctrl.scp_max_iter == 1 else f"scp{ctrl.scp_max_iter}")
+    return {"horizon": horizon, "solver": label, "cost_rs": k["cost_rs"], "tdis_kh": k["tdis_kh"],
+            "act_median_ms": float(np.median(act)), "act_p95_ms": float(np.percentile(act, 95)),
+            "solve_median_ms": float(np.median(solve)), "solve_p95_ms": float(np.percentile(solve, 95)),
+            "scp_mean": float(np.mean(traj["ctrl_scp_iterations"])), "fallbacks": int(traj["ctrl_fallbacks"][-1]),
+            "wall_s": wall}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--days", type=int, default=2)
+    ap.add_argument("--horizons", default="12,24,48")
+    ap.add_argument("--scenario", default="kolkata-summer")
+    ap.add_argument("--json", action="store_true", help="print only the JSON line")
+    args = ap.parse_args()
+    sc = load_scenario(args.scenario)
+    rows = []
+    for h in [int(x) for x in args.horizons.split(",")]:
+        rti, scp, exact = (run(sc, args.days, h, "piqp", 1), run(sc, args.days, h, "piqp", 3),
+                           run(sc, args.days, h, "ipopt"))
+        for r in (rti, scp):
+            r["cost_vs_ipopt_pct"] = 100.0 * (r["cost_rs"] / exact["cost_rs"] - 1.0)
+        rows += [rti, scp, exact]
+    if not args.json:
+        print(f"integrated MPC, scenario {args.scenario}, {args.days} test day(s) "
+              f"({args.days * 48} closed-loop slots per row)")
+        hdr = (f"{'H':>3} {'solver':>7} {'step med':>9} {'step p95':>9} {'solve med':>10} {'solve p95':>10} "
+               f"{'SCP':>5} {'cost Rs':>9} {'tdis Kh':>8} {'vs IPOPT':>9}")
+        print(hdr)
+        print("-" * len(hdr))
+        for r in rows:
+            vs = f"{r['cost_vs_ipopt_pct']:+.2f} %" if "cost_vs_ipopt_pct" in r else ""
+            print(f"{r['horizon']:>3} {r['solver']:>7} {r['act_median_ms']:>7.1f}ms {r['act_p95_ms']:>7.1f}ms "
+                  f"{r['solve_median_ms']:>8.1f}ms {r['solve_p95_ms']:>8.1f}ms {r['scp_mean']:>5.2f} "
+                  f"{r['cost_rs']:>9.2f} {r['tdis_kh']:>8.3f} {vs:>9}")
+        print("step = the controller's whole act() (all SCP iterations, solver calls, result checks); "
+              "aim at H = 48: median <= 10 ms, p95 <= 30 ms, cost within 0.5 % of IPOPT")
+    out = {}
+    for r in rows:
+        tag = f"h{r['horizon']}_{r['solver']}"
+        out[f"{tag}_step_median_ms"] = r["act_median_ms"]
+        out[f"{tag}_step_p95_ms"] = r["act_p95_ms"]
+        out[f"{tag}_solve_median_ms"] = r["solve_median_ms"]
+        out[f"{tag}_cost_rs"] = r["cost_rs"]
+        out[f"{tag}_tdis_kh"] = r["tdis_kh"]
+        if "cost_vs_ipopt_pct" in r:
+            out[f"{tag}_cost_vs_ipopt_pct"] = r["cost_vs_ipopt_pct"]
+    out["days"] = args.days
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
