@@ -120,7 +120,8 @@ def cmd_replay(args) -> int:
     opts = ReplayOptions(path=args.file, speed=args.speed, timeout_s=args.timeout, record=args.record,
                          no_record=args.no_record, controller=args.controller, options=_controller_options(args),
                          seed=args.seed, estimator=args.estimator, launch=not args.external, site=args.site,
-                         listen=args.listen, connect=args.connect, mode=args.mode, log_dir=args.log_dir)
+                         listen=args.listen, connect=args.connect, mode=args.mode, log_dir=args.log_dir,
+                         scenario=args.scenario)
     result = replay(opts)
     if args.json:
         print(json.dumps(result, default=str))
@@ -226,6 +227,7 @@ def add_subcommands(sub, add_controller_args) -> None:
     s.add_argument("--controller", default="rule")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--estimator", choices=["kalman", "passthrough", "none"], default="none")
+    s.add_argument("--scenario", help="plant model for the estimator and controller (default: the recorded config)")
     s.add_argument("--external", action="store_true",
                    help="start no estimator, controller or recorder: only publish (bring your own processes)")
     s.add_argument("--log-dir")

@@ -98,7 +98,7 @@ class Recorder:
         if serve:
             server = rr.GrpcServerSink(port=grpc_port)
             sinks.append(server)
-            log.info("record: live viewer stream at %s (rerun --connect %s)", server.uri, server.uri)
+            log.warning("record: live viewer stream at %s (open it with: rerun %s)", server.uri, server.uri)
         self.rec.set_sinks(*sinks)
         self.styled: set[str] = set()
         self.prefixes: list[str] = []

@@ -82,8 +82,8 @@ class TaskConfig:
 
     task: str = "pure"
     """``pure`` (scenario 3: battery and airflows) or ``combo`` (scenario 2: battery and the eMPC's w_c)."""
-    layout: str = "central"
-    """pure task only: ``central`` (one policy for the building) or ``zone`` (the paper's shared per-zone policy)."""
+    layout: str = "zone"
+    """pure task only: ``zone`` (the paper's policy shared by the zones) or ``central`` (one for the building)."""
     features: str = "rich"
     """``paper`` (the paper's state exactly) or ``rich`` (plus price outlook, occupancy and forecasts)."""
     reward: str = "env"
@@ -119,7 +119,7 @@ class TaskConfig:
     """combo paper reward: selling price ratio, u_t = sigma v_t. [-]"""
     empc_horizon: int = 12
     """combo: the eMPC's horizon. [slots]"""
-    battery_mode: str = "power"
+    battery_mode: str = "net_load"
     """``power`` (the paper's: the action times the battery's power limit) or ``net_load`` (a discharge
     action covers that share of the net load, estimated from the last slot's measured HVAC power and the
     forecast load and PV, so the battery never discharges into the grid at the low selling price). [-]"""

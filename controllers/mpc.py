@@ -5,18 +5,21 @@ perfect-foresight optimum (``oracle``).
 ## The model, derived from the twin's parameters
 The zone term mdot_i c_p (T_c - T_i) is bilinear. The MPC takes the zone cooling power
 Q_i = c_p mdot_i (T_i - T_c) [kW] as its decision instead: the zone network is then linear,
-C dT/dt = -K T + ua T_out + G + d - Q, and is discretised exactly over a slot with the flow-free
+C dT/dt = -K T + ua T_out + G + d - Q, and is discretised exactly over each interval with the flow-free
 transition of ``twin.thermal`` (Phi0 = exp(A0 dt)). The chiller is linear in Q,
-P_c = ((1 - f) sum Q + f c_p M (T_out - T_c)) / COP, the airflow bounds are bounds on Q,
-c_p mdot_min (T_ref - T_c) <= Q <= c_p mdot_max (T_ref - T_c), and the fan is k_f M^2 with
-M = sum_i Q_i / (c_p (T_ref,i - T_c)). What remains nonlinear is the reference temperature T_ref in
-those two places. The fast solver handles it by sequential convex programming in real-time-iteration
-form: each slot solves one convex QP (PIQP, bundled with CasADi) with T_ref taken from the previous
-slot's plan, shifted, and the fan linearised at that plan's airflow with a proximal term, and iterates
-again (``scp_max_iter`` > 1) until the first move and the linearised airflow settle (``scp_tol``); the
-default is one QP per slot. ``solver="ipopt"`` solves the same
-problem exactly (T_ref the decision temperatures, fan exactly quadratic) with IPOPT and exact Hessians:
-the reference that ``benchmarks/bench_mpc.py`` compares the fast solver against.
+P_c = ((1 - f) sum Q + f c_p M (T_out - T_c)) / COP, and the airflow bounds are linear in (Q, T):
+c_p mdot_min (T_avg - T_c) <= Q <= c_p mdot_max (T_avg - T_c), T_avg the interval's mean zone
+temperature. What remains nonlinear is the airflow M = sum_i Q_i / (c_p (T_avg,i - T_c)) in the fan
+power k_f M^2. The fast solver linearises M in (Q, T_avg) at a reference plan, takes the fan's tangent at
+the reference airflow in the power balance and its curvature as a proximal cost, and solves the convex
+QP with PIQP (bundled with CasADi). By default that is one QP per slot linearised at the previous slot's
+plan shifted by one slot (real-time iteration); ``scp_max_iter`` > 1 iterates until the first move and
+the linearised airflow settle (``scp_tol``). ``solver="ipopt"`` solves the same problem exactly (airflows
+as decisions, Q = c_p mdot (T_avg - T_c) as a bilinear equality, the fan exactly quadratic) with IPOPT
+and exact Hessians: the reference that ``benchmarks/bench_mpc.py`` compares the fast solver against.
+
+The horizon (48 slots by default) is split into 12 single slots and then intervals of two slots
+(move blocking), which keeps the QP small where the far future is only forecast anyway.
 
 Applied airflow of the first slot: mdot_i = Q_i / (c_p (T_avg,i - T_c)), T_avg the plan's mean zone
 temperature over the slot, clipped to the bounds.

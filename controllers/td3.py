@@ -105,7 +105,7 @@ def preset(name: str, agent: str = "ddpg", **overrides) -> Hyperparameters:
             tau=0.001, batch_size=128, buffer_size=50_000, learning_starts=128, updates_per_step=1,
             noise_sigma=0.35, noise_sigma_end=0.05, noise_decay=1.0, validation_days=0, eval_every=10_000,
             task=TaskConfig(task="combo" if combo else "pure", layout="zone", features="paper", reward="paper",
-                            w_c_mode="increment"))
+                            w_c_mode="increment", battery_mode="power"))
     elif name == "default":
         hp = Hyperparameters(task=TaskConfig(task="combo" if combo else "pure"))
         if combo:  # an eMPC solve per step: fewer, cheaper episodes

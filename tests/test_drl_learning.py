@@ -107,7 +107,7 @@ def test_batch_twin_observes_like_the_simulator(summer):
     views = twin.reset(rng)
     date = twin.core.dates[1]
     sim = Simulator(summer, [date])
-    task = make_task(summer, TaskConfig())
+    task = make_task(summer, TaskConfig(layout="central"))
     for _ in range(5):
         o_sim = sim.observe()
         o_tw, f_tw = views[1]
@@ -144,7 +144,7 @@ def test_ddpg_same_seed_same_run_other_seed_differs():
     assert not np.allclose(_weights(a["actor"]), _weights(c["actor"]))
 
 
-@pytest.mark.parametrize("agent,kw", [("td3", {}), ("combo", {}), ("ddpg", {"task_layout": "zone"})])
+@pytest.mark.parametrize("agent,kw", [("td3", {}), ("combo", {}), ("ddpg", {"task_layout": "central"})])
 def test_tiny_training_runs_write_a_run_folder(tmp_path, agent, kw):
     out = tmp_path / agent
     s = _train(agent, 1, out=str(out), **kw)
