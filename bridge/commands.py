@@ -76,6 +76,7 @@ def cmd_record(args) -> int:
     from .recorder import run_recorder
 
     out = run_recorder(path=args.out, site=args.site, serve=args.serve, grpc_port=args.grpc_port,
+                       grpc_bind=args.grpc_bind,
                        **zenoh_options(args))
     _print(out, args.json, f"cotwin record: {out['messages']} messages into {out['path']}")
     return 0
@@ -187,6 +188,8 @@ def add_subcommands(sub, add_controller_args) -> None:
     s.add_argument("--out", help="path of the .rrd (default recordings/cotwin-<time>.rrd)")
     s.add_argument("--serve", action="store_true", help="also serve a live Rerun viewer stream (gRPC)")
     s.add_argument("--grpc-port", type=int, default=9876, help="port of the live viewer stream with --serve")
+    s.add_argument("--grpc-bind", default="127.0.0.1",
+                   help="address the live viewer stream binds to (0.0.0.0 for viewers on other machines)")
     s.add_argument("--json", action="store_true")
     add_zenoh_args(s, building=False)
     s.set_defaults(func=cmd_record)

@@ -90,13 +90,14 @@ def build_blueprint(prefixes: list[str], plans: dict[str, set[str]] | None = Non
 class Recorder:
     """Turns decoded messages into Rerun log calls (one recording stream)."""
 
-    def __init__(self, path: str | Path, serve: bool = False, grpc_port: int = 9876, recording_id: str | None = None):
+    def __init__(self, path: str | Path, serve: bool = False, grpc_port: int = 9876, recording_id: str | None = None,
+                 grpc_bind: str = "127.0.0.1"):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id or f"cotwin-{time.time_ns()}")
         sinks = [rr.FileSink(str(self.path))]
         if serve:
-            server = rr.GrpcServerSink(port=grpc_port)
+            server = rr.GrpcServerSink(bind_ip=grpc_bind, port=grpc_port)
             sinks.append(server)
             log.warning("record: live viewer stream at %s (open it with: rerun %s)", server.uri, server.uri)
         self.rec.set_sinks(*sinks)
@@ -265,12 +266,13 @@ def _flush_takes_blocking() -> bool:
 
 
 def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", serve: bool = False, grpc_port: int = 9876,
-                 listen=(), connect=(), mode: str = "peer", config_timeout_s: float = 5.0) -> dict:
+                 grpc_bind: str = "127.0.0.1", listen=(), connect=(), mode: str = "peer",
+                 config_timeout_s: float = 5.0) -> dict:
     """Record ``cotwin/<site>/**`` until SIGINT/SIGTERM; returns counts and the path."""
     path = Path(path) if path else default_recording_path()
     if path.suffix != ".rrd":
         raise ValueError(f"a recording path must end in .rrd, got {str(path)!r}")
-    recorder = Recorder(path, serve=serve, grpc_port=grpc_port)
+    recorder = Recorder(path, serve=serve, grpc_port=grpc_port, grpc_bind=grpc_bind)
     node = NodeBase("recorder", site, SITE_BUILDING, list(listen), list(connect), mode, inbox_size=100_000)
     node.stop.install()
     asked: set[str] = set()

@@ -1,0 +1,119 @@
+"""The shipped sample recording, the estimator judged on it, replay with the Kalman filter, the docs'
+example payloads, and the command line's answers to bad input."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bridge.inspect import inspect_recording, read_recording
+from bridge.messages import decode
+from bridge.replay import ReplayOptions, replay
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLE = ROOT / "recordings" / "sample-noisy-summer-rule-kalman.rrd"
+KEY = "cotwin/kolkata/b1"
+pytestmark = pytest.mark.timeout(120)
+
+
+def cotwin(*args, timeout=90.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "bridge.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+@pytest.fixture(scope="module")
+def sample():
+    return inspect_recording(SAMPLE)
+
+
+def test_sample_recording_is_small_complete_and_styled(sample):
+    assert SAMPLE.stat().st_size < 2_000_000
+    assert sample["messages"][f"{KEY}/measurement"] == 49 and sample["messages"][f"{KEY}/command"] == 48
+    assert sample["messages"][f"{KEY}/estimate"] == 49 and sample["messages"][f"{KEY}/forecast"] == 48
+    assert sample["blueprints"] >= 1 and "sim_time" in sample["timelines"]
+    for entity in ("measurement/zone_temperature_c", "estimate/zone_temperature_c", "truth/zone_temperature_c",
+                   "measurement/power_kw", "measurement/comfort_c"):
+        assert f"{KEY}/{entity}" in sample["static_entities"], entity  # names and colours, logged once
+    b = sample["buildings"][KEY]
+    assert b["fallback_slots"] == [] and b["config"]
+    for k in ("cost_rs", "grid_import_kwh", "hvac_energy_kwh"):  # meters are noisy, money is billed exactly
+        assert b["kpis"][k] == pytest.approx(b["kpis_truth"][k], rel=0.05), k
+    assert b["kpis"]["cost_rs"] == pytest.approx(b["kpis_truth"]["cost_rs"], rel=1e-9)
+
+
+def test_estimator_beats_the_raw_readings_and_stays_bounded_through_dropouts(sample):
+    judged = sample["buildings"][KEY]["estimator"]
+    assert judged["estimator"] == "kalman" and judged["slots"] == 49
+    assert judged["rms_estimate_c"] < 0.75 * judged["rms_measurement_c"], judged
+    rec = read_recording(SAMPLE)
+    truth = {m.slot: np.asarray(m.zone_temperature_c) for m in rec.messages(f"{KEY}/truth")}
+    est = {m.slot: np.asarray(m.zone_temperature_c) for m in rec.messages(f"{KEY}/estimate")}
+    dropped = [(m.slot, z) for m in rec.messages(f"{KEY}/measurement")
+               for z, v in enumerate(m.zone_temperature_c) if v is None]
+    assert dropped, "the sample's scenario drops readings"
+    worst = max(abs(est[k][z] - truth[k][z]) for k, z in dropped)
+    assert worst < 1.0, worst  # predicted through the missing reading, not lost
+    stuck = [abs(est[k][5] - truth[k][5]) for k in range(30, 49)]  # zone 6 is stuck from slot 30
+    assert max(stuck) < 1.0, stuck
+
+
+def test_replaying_the_sample_through_the_kalman_filter_reproduces_its_commands(tmp_path):
+    result = replay(ReplayOptions(path=str(SAMPLE), no_record=True, controller="rule", estimator="kalman",
+                                  log_dir=str(tmp_path / "logs")))
+    v = result["buildings"][KEY]["versus_recorded"]
+    assert v["compared"] == 48 and v["equal"] == 48, v
+
+
+def test_every_example_payload_in_the_protocol_page_decodes():
+    text = (ROOT / "docs" / "protocol.md").read_text()
+    blocks = re.findall(r"```json\n(.*?)\n```", text, re.S)
+    kinds = [decode(b, n_zones=7).KIND for b in blocks]
+    assert set(kinds) == {"measurement", "forecast", "estimate", "command", "diagnostics", "truth", "config"}
+
+
+def test_inspect_cli_prints_json_and_a_table():
+    out = cotwin("inspect", str(SAMPLE), "--json")
+    assert out.returncode == 0, out.stderr
+    info = json.loads(out.stdout)
+    assert info["buildings"][KEY]["measurements"] == 49
+    table = cotwin("inspect", str(SAMPLE))
+    assert table.returncode == 0 and "KPIs recomputed from the recording" in table.stdout
+
+
+@pytest.mark.parametrize("args, match", [
+    (("inspect", "no/such/file.rrd"), "no recording at"),
+    (("inspect", "pyproject.toml"), "not a readable Rerun recording"),
+    (("replay", "no/such/file.rrd"), "no recording at"),
+    (("run", "--days", "0", "--no-record", "--controller", "rule"), "days must be >= 1"),
+    (("run", "--estimator", "none", "--buildings", "0", "--controller", "rule"), "buildings must be in 1..50"),
+    (("run", "--record", "out.csv", "--controller", "rule"), "must end in .rrd"),
+    (("twin", "--clock", "realtime", "--speed", "0"), "speed must be > 0"),
+    (("record", "--out", "x.txt"), "must end in .rrd"),
+])
+def test_bad_input_gives_a_one_line_error_and_exit_code_2(args, match):
+    out = cotwin(*args)
+    assert out.returncode == 2, (out.returncode, out.stdout, out.stderr)
+    assert re.search(match, out.stderr), out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_the_default_controller_is_the_mpc_or_a_clear_fallback():
+    from bridge.launcher import DEFAULT_CONTROLLER, FALLBACK_CONTROLLER, resolve_controller
+    from controllers.base import CONTROLLERS, make_controller
+
+    assert DEFAULT_CONTROLLER == "mpc"
+    name, horizon, note = resolve_controller(DEFAULT_CONTROLLER, {})
+    if DEFAULT_CONTROLLER in CONTROLLERS:
+        assert name == DEFAULT_CONTROLLER and note is None
+    else:
+        assert name == FALLBACK_CONTROLLER and "not available" in note
+    assert horizon >= 1
+    with pytest.raises(ValueError, match="unknown controller 'nosuch'"):
+        resolve_controller("nosuch", {})
+    assert make_controller("rule").horizon == resolve_controller("rule", {})[1]
