@@ -49,12 +49,17 @@ _ZONE_COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (
                  (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)]
 
 
+#: running totals in the controller's diagnostics, left out of its default plot
+_TOTALS = ("commands", "errors", "from_measurement", "from_estimate", "short_forecasts", "act_ms_max", "resets",
+           "dropped", "final")
+
+
 def default_recording_path(stem: str = "cotwin") -> Path:
     stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
     return Path("recordings") / f"{stem}-{stamp}.rrd"
 
 
-def build_blueprint(prefixes: list[str], plans: dict[str, set[str]] | None = None) -> rrb.Blueprint:
+def build_blueprint(prefixes: list[str], plans: dict[str, dict[str, int]] | None = None) -> rrb.Blueprint:
     """The default layout: one tab per building."""
     tabs = []
     for p in prefixes:
@@ -72,10 +77,12 @@ def build_blueprint(prefixes: list[str], plans: dict[str, set[str]] | None = Non
             rrb.TimeSeriesView(name="price [Rs/kWh]", contents=[f"{m}/price_rs_per_kwh"]),
             rrb.TimeSeriesView(name="commands", contents=[f"{c}/battery_kw", f"{c}/dg_kw", f"{m}/fallback"]),
         )
-        plan_views = [rrb.BarChartView(name=f"plan: {name}", origin=f"{d}/plan/{name}")
-                      for name in sorted((plans or {}).get(p, ()))]
+        plan_views = [(rrb.TensorView if ndim == 2 else rrb.BarChartView)(name=f"plan: {name}",
+                                                                           origin=f"{d}/plan/{name}")
+                      for name, ndim in sorted((plans or {}).get(p, {}).items())]
         bottom = rrb.Horizontal(
-            rrb.TimeSeriesView(name="controller diagnostics", origin=d, contents=[f"{d}/act_ms", f"{d}/*"]),
+            rrb.TimeSeriesView(name="controller diagnostics", origin=d,
+                               contents=[f"+ {d}/*"] + [f"- {d}/{t}" for t in _TOTALS]),
             rrb.TimeSeriesView(name="airflow commands [kg/s]", contents=[f"{c}/flow_kg_s"]),
             rrb.BarChartView(name="forecast price [Rs/kWh]", origin=f"/{p}/forecast/price_rs_per_kwh"),
             *plan_views,
@@ -104,7 +111,7 @@ class Recorder:
         self.styled: set[str] = set()
         self.prefixes: list[str] = []
         self.zone_names: dict[str, list[str]] = {}
-        self.plans: dict[str, set[str]] = {}
+        self.plans: dict[str, dict[str, int]] = {}  # building prefix -> plan name -> ndim
         self.last_time: dict[str, tuple[int, float]] = {}
         self.counts: dict[str, int] = {}
         self.rejected: dict[str, int] = {}
@@ -243,9 +250,9 @@ class Recorder:
                     self.rec.log(f"{base}/plan/{name}", rr.BarChart(arr))
                 elif arr.ndim == 2:
                     self.rec.log(f"{base}/plan/{name}", rr.Tensor(arr, dim_names=["slot ahead", "series"]))
-                plans = self.plans.setdefault(prefix, set())
-                if name not in plans:
-                    plans.add(name)
+                plans = self.plans.setdefault(prefix, {})
+                if name not in plans and arr.ndim in (1, 2):
+                    plans[name] = arr.ndim
                     new_plan = True
         if new_plan:
             self.rec.send_blueprint(build_blueprint(self.prefixes, self.plans))
