@@ -19,6 +19,7 @@ The plant runs through :class:`twin.sim.Simulator`, the same object ``cotwin sim
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 import logging
 import math
@@ -176,8 +177,6 @@ class _Twin:
         if index < self.sim.total_slots:
             date, k = self.dates[index // spd], index % spd
         else:  # the closing measurement: 00:00 after the last date
-            import datetime as dt
-
             date, k = self.dates[-1] + dt.timedelta(days=1), 0
         return header_for(self.node.site, self.node.building, date, k, index, self.sim.params.slot_s, self.dates[0])
 

@@ -30,9 +30,8 @@ from bridge.messages import (
     jsonable,
 )
 
-settings.register_profile("bridge-ci", derandomize=True, max_examples=60, deadline=None,
-                          suppress_health_check=[HealthCheck.too_slow])
-settings.load_profile("bridge-ci")
+# derandomised (the CI profile of STYLE.md), set per test so that other modules' profiles are untouched
+CODEC = settings(derandomize=True, max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 # ---------------------------------------------------------------------------------------------
 ids = st.from_regex(r"[a-z][a-z0-9_-]{0,8}", fullmatch=True)
@@ -150,6 +149,7 @@ def configs(draw):
 ALL = st.one_of(measurements(), forecasts(), estimates(), commands(), diagnostics(), truths(), configs())
 
 
+@CODEC
 @given(ALL)
 def test_every_message_survives_a_round_trip(msg):
     payload = encode(msg)
@@ -159,6 +159,7 @@ def test_every_message_survives_a_round_trip(msg):
     assert encode(back) == payload
 
 
+@CODEC
 @given(ALL)
 def test_payloads_are_plain_json_with_schema_and_kind(msg):
     data = json.loads(encode(msg))
