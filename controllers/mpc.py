@@ -426,9 +426,7 @@ class _Problem:
                         np.max(np.maximum(lbx - x, 0), initial=0.0), np.max(np.maximum(x - ubx, 0), initial=0.0)))
         status = str(st.get("return_status", st.get("success", "")))
         ok = bool(st.get("success", False)) and bool(np.all(np.isfinite(x))) and res < 1e-4
-        iters = int(st.get("iter_count", 0) or 0)
-        if iters < 0:
-            iters = 0
+        iters = int(st.get("iter_count", -1))  # -1: the plugin does not report it (PIQP through CasADi)
         if ok:
             self.x_prev = x
         elif res >= 1e-4:
