@@ -67,7 +67,7 @@ def run_controller(*, site: str, building: str, controller: str = "rule", option
         raise ValueError(f"source must be one of {SOURCES}, got {source!r}")
     ctrl = build_controller(controller, **(options or {}))  # unknown names fail here, before any session
     sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
-    node = NodeBase("controller", site, building, list(listen), list(connect), mode)
+    node = NodeBase("controller", site, building, list(listen), list(connect), mode, announce_on_enter=False)
     node.stop.install()
     with node:
         keys = node.keys
@@ -83,6 +83,8 @@ def run_controller(*, site: str, building: str, controller: str = "rule", option
         horizon = int(getattr(ctrl, "horizon", None) or sc.params.slots_per_day)
         log.info("controller %s for %s/%s (source %s, horizon %d)", controller, site, building, source, horizon)
         filler = ReadingFiller(sc.n_zones, sc.comfort.setpoint_c, sc.initial.soc)
+        _warm_up(sc, horizon)
+        node.announce()  # ready: the twin may start
         pending: dict[int, _Slot] = {}
         last_acted = -1
         stats = {"commands": 0, "errors": 0, "from_measurement": 0, "from_estimate": 0, "short_forecasts": 0,
@@ -140,6 +142,33 @@ def run_controller(*, site: str, building: str, controller: str = "rule", option
             for old in [j for j in pending if j <= k]:
                 del pending[old]
         return {"counters": node.counters.as_dict(), **stats}
+
+
+def _warm_up(sc: Scenario, horizon: int) -> None:
+    """Run the codec and the conversions once on a made-up slot, so that slot 0 does not pay their
+    first-call costs. The controller is not asked: a warm start from a made-up slot could change what it
+    decides at slot 0."""
+    from twin.sim import Simulator
+
+    from .convert import forecast_to_msg
+    from .messages import LastSlot, decode, header_for
+
+    try:
+        day = sc.test_days[0]
+        sim = Simulator(sc, [day])
+        obs, fc = sim.observe(), sim.forecast(horizon)
+        hdr = header_for("warm", "up", day, 0, 0, sc.params.slot_s, day)
+        f = decode(encode(forecast_to_msg(fc, hdr)), kind="forecast")
+        m = Measurement(**hdr, zone_temperature_c=obs.zone_temperature_c.tolist(),
+                        outdoor_temperature_c=obs.outdoor_temperature_c, soc=obs.soc, dg_power_kw=0.0,
+                        price_rs_per_kwh=obs.price_rs_per_kwh, sell_price_rs_per_kwh=obs.sell_price_rs_per_kwh,
+                        grid_available=obs.grid_available, comfort_lower_c=obs.comfort_lower_c,
+                        comfort_upper_c=obs.comfort_upper_c, occupied=obs.occupied,
+                        last_slot=LastSlot(flow_kg_s=[0.0] * sc.n_zones))
+        observation_from(decode(encode(m), kind="measurement"))
+        forecast_from_msg(f, horizon)
+    except Exception as e:  # noqa: BLE001 - warming up is an optimisation, never a failure
+        log.debug("controller: warm-up skipped: %s", e)
 
 
 def act(node: NodeBase, ctrl, name: str, s: _Slot, use_estimate: bool, filler: ReadingFiller, horizon: int,

@@ -109,7 +109,7 @@ def run_estimator(*, site: str, building: str, estimator: str = "kalman", scenar
     if estimator not in ESTIMATORS:
         raise ValueError(f"unknown estimator {estimator!r}; known: {', '.join(ESTIMATORS)}")
     sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
-    node = NodeBase("estimator", site, building, list(listen), list(connect), mode)
+    node = NodeBase("estimator", site, building, list(listen), list(connect), mode, announce_on_enter=False)
     node.stop.install()
     with node:
         keys = node.keys
@@ -120,6 +120,7 @@ def run_estimator(*, site: str, building: str, estimator: str = "kalman", scenar
             sc, _ = fetch_scenario(node, config_timeout_s)
         node.n_zones = sc.n_zones
         est = make_estimator(estimator, sc, **(options or {}))
+        node.announce()  # ready: the twin may start
         log.info("estimator %s for %s/%s: %d zones", estimator, site, building, sc.n_zones)
         forecasts: dict[int, ForecastMsg] = {}
         previous: Measurement | None = None

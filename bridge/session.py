@@ -233,6 +233,9 @@ class NodeBase:
     connect: list[str] = field(default_factory=list)
     mode: str = "peer"
     inbox_size: int = 10_000
+    announce_on_enter: bool = True
+    """Declare the liveliness token on entry; False: the process calls :meth:`announce` once it is
+    ready (peers take the token to mean "ready": the twin starts slot 0 when it sees it)."""
 
     def __post_init__(self) -> None:
         check_id(self.role, "role")
@@ -254,7 +257,8 @@ class NodeBase:
     def __enter__(self) -> NodeBase:
         conf = zenoh_config(self.listen, self.connect, self.mode)
         self.session = zenoh.open(conf)
-        self._token = self.session.liveliness().declare_token(self.keys.alive(self.role))
+        if self.announce_on_enter:
+            self.announce()
         self.peers = Liveliness(self.session, f"cotwin/{self.site}/*/alive/*", self._on_liveliness)
         log.info("%s: session %s open (listen %s, connect %s)", self.role, self.session.info.zid(), self.listen,
                  self.connect)
@@ -286,6 +290,11 @@ class NodeBase:
             self.session.close()
             self.session = None
         log.info("%s: closed", self.role)
+
+    def announce(self) -> None:
+        """Declare this process's liveliness token (once)."""
+        if self._token is None:
+            self._token = self.session.liveliness().declare_token(self.keys.alive(self.role))
 
     def _on_liveliness(self, key: str, alive: bool) -> None:
         log.info("%s: %s %s", self.role, key, "alive" if alive else "gone")
