@@ -2,7 +2,7 @@
 estimator and controller can run against recorded data (from the twin or from hardware).
 
 The replay plays the plant's part: for each recorded slot, in order, it publishes the exact recorded
-payloads -- forecast, truth (if recorded), measurement -- then, by default (lockstep), waits for the
+payloads -- forecast, measurement, truth (if recorded) -- then, by default (lockstep), waits for the
 command of that slot from every building's controller (at most ``timeout_s``; not at all while no
 controller is alive), or, with ``speed``, holds each slot for ``slot_s / speed`` seconds of wall time.
 It answers ``config`` queries with the recorded config, so estimators and controllers started without
@@ -99,7 +99,7 @@ def replay(opts: ReplayOptions) -> dict:
     plan: dict[int, dict[str, list[tuple[str, bytes]]]] = {}
     finals: dict[str, set[int]] = {p: set() for p in prefixes}
     slot_s = 1800
-    kinds = ("forecast", "truth", "measurement") if opts.truth else ("forecast", "measurement")
+    kinds = ("forecast", "measurement", "truth") if opts.truth else ("forecast", "measurement")
     for p in prefixes:
         cfg = rec.config(p)
         n = len(cfg.zone_names) if cfg is not None else None

@@ -1,7 +1,8 @@
 """``cotwin twin``: the plant as a Zenoh process.
 
-Each slot k the twin publishes, in this order, the forecast, the ground truth and the (noisy) measurement
-of slot k, then waits for the command of slot k and steps the plant with it:
+Each slot k the twin publishes, in this order, the forecast and the (noisy) measurement of slot k, then
+the ground truth (and its diagnostics of slot k-1) while the controller works, waits for the command of
+slot k and steps the plant with it:
 
 - **lockstep** clock: it waits up to ``timeout_s`` for a valid command of slot k;
 - **realtime** clock: slot k lasts ``slot_s / speed`` seconds of wall time; a command must arrive
@@ -171,6 +172,7 @@ class _Twin:
         self.fallback_slots: list[int] = []
         self.stale_commands = 0
         self.published = {"measurement": 0, "forecast": 0, "truth": 0}
+        self.pending_diagnostics: dict | None = None
 
     def header(self, index: int) -> dict:
         spd = self.sim.slots_per_day
@@ -236,13 +238,17 @@ class _Twin:
             fc = self.sim.forecast(self.opts.horizon)
             node.put(keys.forecast, forecast_to_msg(fc, self.header(index)))
             self.published["forecast"] += 1
+        meas = self.measurement(index, obs, fallback)
+        t_sent = node.put(keys.measurement, meas)
+        self.published["measurement"] += 1
+        # what nobody waits for goes out while the controller works on the measurement
         outdoor = obs.outdoor_temperature_c if obs is not None else float(
             self.sim.world.day(self.dates[-1]).outdoor_c[-1])
         node.put(keys.truth, self.truth(index, outdoor))
         self.published["truth"] += 1
-        meas = self.measurement(index, obs, fallback)
-        t_sent = node.put(keys.measurement, meas)
-        self.published["measurement"] += 1
+        if self.pending_diagnostics is not None:
+            node.publish_diagnostics(self.pending_diagnostics)
+            self.pending_diagnostics = None
         node.last_header = self.header(index)
         return meas, t_sent
 
@@ -332,7 +338,7 @@ class _Twin:
             sim.step(sp, {"fallback": float(fallback), "command_latency_ms": lat})
             node.extra_diagnostics.update(fallback_slots=len(self.fallback_slots), stale_commands=self.stale_commands,
                                           slot=index, mode="fallback" if fallback else "controller")
-            node.publish_diagnostics(self.header(index))
+            self.pending_diagnostics = self.header(index)  # sent with the next measurement
             self.loop_ms.append((time.perf_counter() - t0) * 1e3)
             if slot_end is not None:
                 pause = slot_end - time.perf_counter()
