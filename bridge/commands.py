@@ -97,6 +97,9 @@ def cmd_run(args) -> int:
     except RuntimeError as e:  # a process that could not start: its log tail says why
         print(f"cotwin run: error: {e}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print("cotwin run: interrupted; the processes were stopped", file=sys.stderr)
+        return 130
     if args.json:
         print(json.dumps(result, default=str))
     else:
@@ -123,7 +126,14 @@ def cmd_replay(args) -> int:
                          seed=args.seed, estimator=args.estimator, launch=not args.external, site=args.site,
                          listen=args.listen, connect=args.connect, mode=args.mode, log_dir=args.log_dir,
                          scenario=args.scenario)
-    result = replay(opts)
+    try:
+        result = replay(opts)
+    except RuntimeError as e:
+        print(f"cotwin replay: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("cotwin replay: interrupted; the processes were stopped", file=sys.stderr)
+        return 130
     if args.json:
         print(json.dumps(result, default=str))
     else:
