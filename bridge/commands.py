@@ -249,8 +249,3 @@ def add_subcommands(sub, add_controller_args) -> None:
     add_zenoh_args(s, building=False)
     s.set_defaults(func=cmd_replay)
 
-
-def _main() -> int:  # pragma: no cover - convenience for `python -m bridge.commands`
-    from .cli import main
-
-    return main(sys.argv[1:])
