@@ -38,13 +38,9 @@ SOURCES = ("measurement", "estimate")
 
 
 def build_controller(name: str, **options):
-    """:func:`controllers.base.make_controller`, without importing every controller family for the
-    baseline: the rule controller alone does not pull in CasADi or torch (seconds of start-up)."""
-    import controllers.rule  # noqa: F401 - registers "rule"
-    from controllers.base import CONTROLLERS, make_controller
+    """:func:`controllers.base.make_controller` (which imports only the named controller's family)."""
+    from controllers.base import make_controller
 
-    if name in CONTROLLERS:
-        return CONTROLLERS[name](**options)
     return make_controller(name, **options)
 
 

@@ -187,7 +187,7 @@ class _Twin:
         res = self.sim.last
         if res is None:
             return None
-        row = self.sim.recorder.rows[-1]
+        row = self.sim.last_row
         s, sens = self.scenario.sensors, self.sensors
         vals = {}
         for name in _NOISY_POWERS:
@@ -206,7 +206,7 @@ class _Twin:
         st = self.sim.state
         temps = self.sensors.zone_temperatures(index, st.zone_temperature_c[0])
         if obs is None:
-            row = self.sim.recorder.rows[-1]
+            row = self.sim.last_row
             ctx = dict(outdoor=float(self.sim.world.day(self.dates[-1]).outdoor_c[-1]),
                        price=row["price_rs_per_kwh"], sell=row["sell_price_rs_per_kwh"],
                        grid=bool(row["grid_available"]), lo=row["comfort_lower_c"], hi=row["comfort_upper_c"],
@@ -226,8 +226,8 @@ class _Twin:
     def truth(self, index: int, obs_outdoor: float) -> Truth:
         st = self.sim.state
         last = None
-        if self.sim.recorder.rows:
-            last = jsonable(self.sim.recorder.rows[-1])
+        if self.sim.last_row is not None:
+            last = jsonable(self.sim.last_row)
         return Truth(**self.header(index), zone_temperature_c=[float(x) for x in st.zone_temperature_c[0]],
                      soc=float(st.soc[0]), dg_power_kw=float(st.dg_power_kw[0]),
                      outdoor_temperature_c=float(obs_outdoor), last_slot=last)

@@ -58,20 +58,30 @@ def register(cls):
     return cls
 
 
+#: which module defines each shipped controller, so that building one imports only its family
+#: (the learning family pulls in torch, the MPC family CasADi)
+CONTROLLER_MODULES = {"rule": "controllers.rule", "mpc": "controllers.mpc", "empc": "controllers.mpc",
+                      "oracle": "controllers.mpc", "ddpg": "controllers.drl", "td3": "controllers.drl",
+                      "combo": "controllers.drl"}
+
+
 def make_controller(name: str, **options) -> Controller:
     """Build a controller by name with its options (``cotwin simulate --controller NAME``)."""
-    _import_all()
     if name not in CONTROLLERS:
-        raise ValueError(f"unknown controller {name!r}; known: {', '.join(sorted(CONTROLLERS))}")
+        mods = [CONTROLLER_MODULES[name]] if name in CONTROLLER_MODULES else sorted(set(CONTROLLER_MODULES.values()))
+        for mod in mods:
+            _import(mod)
+    if name not in CONTROLLERS:
+        known = sorted(set(CONTROLLERS) | set(CONTROLLER_MODULES))
+        raise ValueError(f"unknown controller {name!r}; known: {', '.join(known)}")
     return CONTROLLERS[name](**options)
 
 
-def _import_all() -> None:
+def _import(mod: str) -> None:
     import importlib
 
-    for mod in ("controllers.rule", "controllers.mpc", "controllers.drl"):
-        try:
-            importlib.import_module(mod)
-        except ModuleNotFoundError as e:
-            if e.name != mod:
-                raise
+    try:
+        importlib.import_module(mod)
+    except ModuleNotFoundError as e:
+        if e.name != mod:
+            raise

@@ -40,12 +40,11 @@ import casadi as ca
 import numpy as np
 
 from twin.battery import self_discharge_factor
-from twin.forecast import Forecast, Forecaster
+from twin.forecast import Forecast
 from twin.interface import Observation, Setpoints
 from twin.params import PlantParams
 from twin.scenario import Scenario
 from twin.thermal import zone_transition
-from twin.world import World
 
 from .base import Controller, register
 from .rule import RuleBasedController
@@ -739,6 +738,9 @@ class Oracle(IntegratedMpc):
         self.run_dates = list(dates)
 
     def reset(self, scenario, seed=None) -> None:
+        from twin.forecast import Forecaster
+        from twin.world import World
+
         super().reset(scenario, seed)
         self.world = World(scenario)
         self.truth = Forecaster(self.world, error="none")
@@ -766,7 +768,7 @@ class Oracle(IntegratedMpc):
         return sp
 
 
-def _with_realised_gains(fc: Forecast, world: World) -> Forecast:
+def _with_realised_gains(fc: Forecast, world) -> Forecast:
     """The perfect forecast with the realised internal gains and non-HVAC load (the truth)."""
     truth = world.horizon(fc.date, fc.slot, fc.horizon)
     return dataclasses.replace(fc, internal_gains_kw=truth["internal_gains_kw"], non_hvac_kw=truth["non_hvac_kw"])

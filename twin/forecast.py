@@ -24,11 +24,14 @@ from __future__ import annotations
 
 import datetime as dt
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .scenario import FORECAST_ERROR_LEVELS, Scenario
-from .world import World
+
+if TYPE_CHECKING:  # the world pulls in pvlib; a forecast's consumers need not
+    from .world import World
 
 __all__ = ["Forecast", "Forecaster", "ERROR_LEVELS"]
 

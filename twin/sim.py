@@ -140,6 +140,11 @@ class Simulator:
         self.index += 1
         return res
 
+    @property
+    def last_row(self) -> dict | None:
+        """The trajectory row of the last slot stepped (flat columns), or None before the first step."""
+        return self.recorder.rows[-1] if self.recorder.rows else None
+
     def trajectory(self) -> Trajectory:
         return self.recorder.build()
 
