@@ -9,18 +9,10 @@ from __future__ import annotations
 import json
 import sys
 
+from .cli import _controller_options
 from .session import add_zenoh_args, zenoh_options
 
 __all__ = ["add_subcommands"]
-
-
-def _controller_options(args) -> dict:
-    opts = {}
-    for key in ("horizon", "w_e", "w_c", "checkpoint"):
-        v = getattr(args, key, None)
-        if v is not None:
-            opts[key] = v
-    return opts
 
 
 def _print(obj, as_json: bool, text: str | None = None) -> None:

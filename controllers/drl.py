@@ -23,7 +23,7 @@ from twin.forecast import Forecast
 from twin.interface import Observation, Setpoints
 
 from .base import Controller, register
-from .mdp import FORECAST_SLOTS, TaskConfig, make_task
+from .mdp import FORECAST_SLOTS, STATE_VERSION, TaskConfig, make_task
 
 __all__ = ["LearnedSupervisor", "DdpgController", "Td3Controller", "ComboController", "CHECKPOINTS",
            "load_actor", "shipped_checkpoint"]
@@ -52,6 +52,9 @@ def load_actor(folder: str | Path):
     if not cfg_path.exists() or not w_path.exists():
         raise FileNotFoundError(f"checkpoint folder {str(folder)!r} must hold config.json and actor.pt")
     cfg = json.loads(cfg_path.read_text())
+    if cfg.get("state_version") != STATE_VERSION:
+        raise ValueError(f"checkpoint {str(folder)!r} was trained on state version {cfg.get('state_version')}, "
+                         f"this code defines version {STATE_VERSION}: retrain it (cotwin train)")
     algo = importlib.import_module(f"controllers.{cfg['algorithm']}")
     hp = cfg["hyperparameters"]
     actor = algo.Actor(cfg["obs_dim"], cfg["act_dim"], hp["hidden"], hp["norm"])

@@ -64,11 +64,13 @@ from twin.thermal import hvac_power_kw
 
 __all__ = [
     "TaskConfig", "Task", "PureTask", "ComboTask", "make_task", "BatchTwin", "dg_rule", "observation_of",
-    "FORECAST_SLOTS",
+    "FORECAST_SLOTS", "STATE_VERSION",
 ]
 
 #: forecast slots every task asks for (24 h: the price outlook needs a day)
 FORECAST_SLOTS = 48
+#: version of the state and action definitions below; a checkpoint records it and is refused by another
+STATE_VERSION = 3
 # scales that bring the physical features to order one
 T_REF_C, T_SCALE_K, T_OUT_REF_C = 25.0, 5.0, 30.0
 PRICE_SCALE_RS_PER_KWH = 5.0
@@ -152,13 +154,17 @@ def _first(mask: np.ndarray, default: float) -> float:
 
 
 def price_outlook(fc: Forecast) -> np.ndarray:
-    """[price now, rank of now among the next 24 h, 24-h mean, max and min of the next 12 h, mean of the
-    next 3 h]; prices over PRICE_SCALE, the rank in [0, 1]."""
+    """[price now, share of the next 6, 12 and 24 h cheaper than now, 24-h mean, max and min of the next
+    12 h, mean of the next 3 h]; prices over PRICE_SCALE, the shares in [0, 1]."""
     p = np.asarray(fc.price_rs_per_kwh, float)
     p0 = p[0]
-    rank = float(np.mean(p[1:48] < p0)) if p.size > 1 else 0.5
+
+    def rank(k):
+        return float(np.mean(p[1:k + 1] < p0)) if p.size > 1 else 0.5
+
     s = PRICE_SCALE_RS_PER_KWH
-    return np.array([p0 / s, rank, p[:48].mean() / s, p[:24].max() / s, p[:24].min() / s, p[:6].mean() / s])
+    return np.array([p0 / s, rank(12), rank(24), rank(47), p[:48].mean() / s, p[:24].max() / s, p[:24].min() / s,
+                     p[:6].mean() / s])
 
 
 def time_features(obs: Observation, fc: Forecast) -> np.ndarray:
@@ -272,14 +278,14 @@ class PureTask(Task):
 
     def _dims(self) -> int:
         """Length of the state vector (see :meth:`state`): the paper's is [SOC, v_t, T (n), T_delta, T_out];
-        ``rich`` adds 21 outlook, weather and time features (central: plus the zones' distance to the next
+        ``rich`` adds 23 outlook, weather and time features (central: plus the zones' distance to the next
         band and their gains, 2n; per zone: the zone's own distance, gains and size, 3 - the price now)."""
         n = self.n
         if self.cfg.features == "paper":
             return n + 4
         if self.cfg.layout == "central":
-            return 1 + 3 * n + 6 + 7 + 7
-        return (n + 4) + 3 + 5 + 6 + 7
+            return 1 + 3 * n + 8 + 7 + 7
+        return (n + 4) + 3 + 7 + 6 + 7
 
     def state(self, obs, fc, b=0):
         n = self.n
@@ -356,7 +362,7 @@ class ComboTask(Task):
     def __init__(self, scenario: Scenario, cfg: TaskConfig, empc_factory=None):
         super().__init__(scenario, cfg)
         self.agents, self.act_dim = 1, 2
-        self.obs_dim = 7 if cfg.features == "paper" else 7 + 5 + 7 + 1 + 3 + 2
+        self.obs_dim = 7 if cfg.features == "paper" else 7 + 7 + 7 + 1 + 3 + 2
         self._factory = empc_factory
         self.empcs: list = []
         self.w_c = np.zeros(0)
@@ -368,7 +374,7 @@ class ComboTask(Task):
         from controllers.mpc import HvacEmpc
 
         w = self.cfg.w_c_initial
-        return HvacEmpc(horizon=self.cfg.empc_horizon, w_e=1.0 - w, w_c=w)
+        return HvacEmpc(horizon=self.cfg.empc_horizon, w_e=1.0 - w, w_c=w, battery="idle")
 
     def reset(self, batch: int, seed: int | None = None) -> None:
         while len(self.empcs) < batch:
@@ -406,8 +412,10 @@ class ComboTask(Task):
         self.w_raw[b], self.w_c[b] = raw, w
         empc = self.empcs[b]
         empc.set_weights(1.0 - w, w)
-        sp = empc.act(obs, fc)
-        flow = np.asarray(sp.flow_kg_s, float)
+        if hasattr(empc, "airflows"):  # the eMPC's airflows only: the agent runs the battery
+            flow = np.asarray(empc.airflows(obs, fc), float)
+        else:
+            flow = np.asarray(empc.act(obs, fc).flow_kg_s, float)
         battery = self._battery_kw(a[0], obs, fc)
         dg = 0.0
         if not obs.grid_available:

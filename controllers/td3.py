@@ -22,7 +22,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .mdp import BatchTwin, TaskConfig, make_task
+from .mdp import STATE_VERSION, BatchTwin, TaskConfig, make_task
 from .replay import OUNoise, ReplayBuffer
 from .runs import RunFolder, evaluate_actor, score, split_validation
 
@@ -155,6 +155,7 @@ class Critic(nn.Module):
 
 def checkpoint_config(hp: Hyperparameters, obs_dim: int, act_dim: int, agent: str) -> dict:
     return {"algorithm": ALGORITHM, "agent": agent, "obs_dim": obs_dim, "act_dim": act_dim,
+            "state_version": STATE_VERSION,
             "hyperparameters": dataclasses.asdict(hp), "task": hp.task.to_dict()}
 
 
