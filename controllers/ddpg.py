@@ -101,7 +101,8 @@ def preset(name: str, agent: str = "ddpg", **overrides) -> Hyperparameters:
             tau=0.001, batch_size=128, buffer_size=50_000, learning_starts=128, updates_per_step=1,
             noise_sigma=0.35, noise_sigma_end=0.05, noise_decay=1.0, validation_days=0, eval_every=10_000,
             task=TaskConfig(task="combo" if combo else "pure", layout="zone", features="paper", reward="paper",
-                            w_c_mode="increment", battery_mode="power"))
+                            w_c_mode="increment", battery_mode="power", soc_shaping=False,
+                            shared_battery_noise=False))
     elif name == "default":
         hp = Hyperparameters(task=TaskConfig(task="combo" if combo else "pure"))
         if combo:  # an eMPC solve per step: fewer, cheaper episodes
@@ -214,14 +215,18 @@ def train(hp: Hyperparameters, out: str | None = None, *, agent: str = "ddpg", p
                 actions = actor(torch.from_numpy(obs)).numpy().astype(float)
             actor.train()
             noise.sigma = sigma_at(episode)
-            actions = np.clip(actions + noise(), -1.0, 1.0)
+            n_t = noise()
+            for j in task.building_dims:  # one decision per building: one noise per building
+                n_t[:, j] = np.repeat(n_t[::A, j], A)
+            actions = np.clip(actions + n_t, -1.0, 1.0)
         setpoints = [task.setpoints(actions[b * A:(b + 1) * A], o, f, b) for b, (o, f) in enumerate(views)]
         step = twin.step(setpoints, rng_env)
         rewards = np.concatenate([task.reward(step.result, b, step.disc_zone_kh[b], views[b][0]) for b in range(B)])
+        ret += rewards.reshape(B, A).sum(axis=1) / hp.task.reward_scale  # the return logged is unshaped
+        rewards += np.concatenate([task.shaping(views[b], step.next_views[b], hp.gamma) for b in range(B)])
         next_obs = states_of(step.next_views)
         rb.add(obs, actions, rewards, next_obs)  # day end is a truncation: no done flag, bootstrap on
         env_steps += B
-        ret += rewards.reshape(B, A).sum(axis=1) / hp.task.reward_scale
         cost += step.result.cost_rs
         tdis += step.disc_zone_kh.sum(axis=1)
         views = step.views

@@ -125,6 +125,12 @@ class TaskConfig:
     """``power`` (the paper's: the action times the battery's power limit) or ``net_load`` (a discharge
     action covers that share of the net load, estimated from the last slot's measured HVAC power and the
     forecast load and PV, so the battery never discharges into the grid at the low selling price). [-]"""
+    soc_shaping: bool = True
+    """Add the potential-based shaping gamma Phi(s') - Phi(s), Phi the stored energy valued at the coming
+    day's mean price (:meth:`Task.shaping`); training only, it changes no optimal policy. [-]"""
+    shared_battery_noise: bool = True
+    """zone layout: one exploration noise on the battery share per building (else per zone, which
+    averages to sigma / sqrt(n) on the battery). [-]"""
     flow_deadband: float = 0.05
     """pure: share of the airflow action's range at each end that maps to exactly off / exactly full
     (tanh never reaches -1, so without it "off" would leak a few per cent of flow all night). [-]"""
@@ -227,6 +233,10 @@ class Task:
     obs_dim: int
     act_dim: int
     agents: int = 1
+    #: action dimensions that are one decision of the building however many agents share it (the zone
+    #: layout's battery share): exploration noise on them is drawn once per building, not once per agent,
+    #: or it would average out over the zones
+    building_dims: tuple[int, ...] = ()
 
     def __init__(self, scenario: Scenario, cfg: TaskConfig):
         self.scenario = scenario
@@ -248,6 +258,22 @@ class Task:
     def reward(self, res: SlotResult, b: int, disc_zone_kh: np.ndarray, start_obs: Observation) -> np.ndarray:
         """(agents,) rewards of the slot just stepped, already times ``reward_scale``."""
         raise NotImplementedError
+
+    def potential(self, obs: Observation, fc: Forecast) -> float:
+        """Phi(s): the stored energy valued at the discharge efficiency times the mean price of the next 24 h
+        (what it will roughly save). [Rs]"""
+        bt = self.params.battery
+        return float(obs.soc * bt.capacity_kwh * bt.discharge_efficiency * np.mean(fc.price_rs_per_kwh[:48]))
+
+    def shaping(self, view, next_view, gamma: float) -> np.ndarray:
+        """(agents,) potential-based shaping gamma Phi(s') - Phi(s) (Ng, Harada and Russell, 1999: it leaves
+        the optimal policy unchanged), shared by the agents and times ``reward_scale``; zero unless
+        ``soc_shaping``. It credits charging when the price is below what stored energy will be worth at
+        once, instead of only after the critic has propagated the later saving back."""
+        if not self.cfg.soc_shaping:
+            return np.zeros(self.agents, np.float32)
+        f = gamma * self.potential(*next_view) - self.potential(*view)
+        return np.full(self.agents, f / self.agents * self.cfg.reward_scale, np.float32)
 
     def _battery_kw(self, a: float, obs: Observation, fc: Forecast) -> float:
         """Battery power [kW] (+ charging) of the battery action ``a`` in [-1, 1] (see ``battery_mode``)."""
@@ -274,6 +300,8 @@ class PureTask(Task):
             self.agents, self.act_dim = 1, 1 + n
         else:
             self.agents, self.act_dim = n, 2
+            if cfg.shared_battery_noise:
+                self.building_dims = (0,)
         self.obs_dim = self._dims()
 
     def _dims(self) -> int:
