@@ -67,6 +67,12 @@ def cmd_train(args) -> int:
     s = run_train(args.agent, args.scenario, args.episodes, args.seed, args.out, args.preset, args.algo,
                   progress=not args.json, test_days=args.test_days, **over)
     pub = _summary_public(s)
+    if args.ship:
+        if not args.out:
+            raise ValueError("--ship needs --out (the run folder to ship from)")
+        from controllers.runs import ship_checkpoint
+
+        pub["shipped"] = str(ship_checkpoint(args.out, args.agent, args.scenario, pub))
     if args.json:
         print(json.dumps(pub, default=str))
         return 0
@@ -84,6 +90,8 @@ def cmd_train(args) -> int:
         print(format_kpi_table(runs, "KPIs of the selected actor"))
     if args.out:
         print(f"\nrun folder: {args.out}")
+    if pub.get("shipped"):
+        print(f"shipped to {pub['shipped']} (with kpis.json)")
     return 0
 
 
@@ -384,6 +392,8 @@ def add_subcommands(sub, add_controller_args) -> None:
     s.add_argument("--comfort-weight", type=float, help="W in the env reward [Rs/(K h)]")
     s.add_argument("--validation-days", type=int, help="training days held out for model selection")
     s.add_argument("--test-days", type=int, help="test days to report at the end (default all, 0 none)")
+    s.add_argument("--ship", action="store_true",
+                   help="copy the selected checkpoint into controllers/checkpoints/<scenario>/<agent>/ with its KPIs")
     s.add_argument("--json", action="store_true", help="print one JSON object")
     s.set_defaults(func=cmd_train)
 

@@ -70,7 +70,9 @@ __all__ = [
 #: forecast slots every task asks for (24 h: the price outlook needs a day)
 FORECAST_SLOTS = 48
 #: version of the state and action definitions below; a checkpoint records it and is refused by another
-STATE_VERSION = 3
+STATE_VERSION = 4
+PRICE_HOURS = 24  # hourly prices in the price outlook
+N_OUTLOOK = 8 + PRICE_HOURS
 # scales that bring the physical features to order one
 T_REF_C, T_SCALE_K, T_OUT_REF_C = 25.0, 5.0, 30.0
 PRICE_SCALE_RS_PER_KWH = 5.0
@@ -90,7 +92,7 @@ class TaskConfig:
     """``paper`` (the paper's state exactly) or ``rich`` (plus price outlook, occupancy and forecasts)."""
     reward: str = "env"
     """``paper`` (the paper's reward literally) or ``env`` (the twin's cost + weighted discomfort)."""
-    comfort_weight_rs_per_kh: float = 60.0
+    comfort_weight_rs_per_kh: float = 40.0
     """W: price of one kelvin-hour of band violation in the ``env`` reward. [Rs/(K h)]"""
     unserved_penalty_rs_per_kwh: float = 50.0
     """U: price of unserved energy in the ``env`` reward. [Rs/kWh]"""
@@ -161,7 +163,8 @@ def _first(mask: np.ndarray, default: float) -> float:
 
 def price_outlook(fc: Forecast) -> np.ndarray:
     """[price now, share of the next 6, 12 and 24 h cheaper than now, 24-h mean, max and min of the next
-    12 h, mean of the next 3 h]; prices over PRICE_SCALE, the shares in [0, 1]."""
+    12 h, mean of the next 3 h, then the next 24 h hour by hour (24)]; prices over PRICE_SCALE, the shares
+    in [0, 1]."""
     p = np.asarray(fc.price_rs_per_kwh, float)
     p0 = p[0]
 
@@ -169,8 +172,9 @@ def price_outlook(fc: Forecast) -> np.ndarray:
         return float(np.mean(p[1:k + 1] < p0)) if p.size > 1 else 0.5
 
     s = PRICE_SCALE_RS_PER_KWH
-    return np.array([p0 / s, rank(12), rank(24), rank(47), p[:48].mean() / s, p[:24].max() / s, p[:24].min() / s,
-                     p[:6].mean() / s])
+    hourly = np.resize(p[:48], 48).reshape(PRICE_HOURS, -1).mean(axis=1)  # the next 24 h, hour by hour
+    return np.concatenate([[p0 / s, rank(12), rank(24), rank(47), p[:48].mean() / s, p[:24].max() / s,
+                            p[:24].min() / s, p[:6].mean() / s], hourly / s])
 
 
 def time_features(obs: Observation, fc: Forecast) -> np.ndarray:
@@ -306,14 +310,15 @@ class PureTask(Task):
 
     def _dims(self) -> int:
         """Length of the state vector (see :meth:`state`): the paper's is [SOC, v_t, T (n), T_delta, T_out];
-        ``rich`` adds 23 outlook, weather and time features (central: plus the zones' distance to the next
-        band and their gains, 2n; per zone: the zone's own distance, gains and size, 3 - the price now)."""
+        ``rich`` adds the price outlook (N_OUTLOOK), weather (7) and time (7) features (central: plus the
+        zones' distance to the next band and their gains, 2n; per zone: the zone's own distance, gains and
+        size, 3, and not the price now again)."""
         n = self.n
         if self.cfg.features == "paper":
             return n + 4
         if self.cfg.layout == "central":
-            return 1 + 3 * n + 8 + 7 + 7
-        return (n + 4) + 3 + 7 + 6 + 7
+            return 1 + 3 * n + N_OUTLOOK + 7 + 7
+        return (n + 4) + 3 + (N_OUTLOOK - 1) + 6 + 7
 
     def state(self, obs, fc, b=0):
         n = self.n
@@ -390,7 +395,7 @@ class ComboTask(Task):
     def __init__(self, scenario: Scenario, cfg: TaskConfig, empc_factory=None):
         super().__init__(scenario, cfg)
         self.agents, self.act_dim = 1, 2
-        self.obs_dim = 7 if cfg.features == "paper" else 7 + 7 + 7 + 1 + 3 + 2
+        self.obs_dim = 7 if cfg.features == "paper" else 7 + (N_OUTLOOK - 1) + 7 + 1 + 3 + 2
         self._factory = empc_factory
         self.empcs: list = []
         self.w_c = np.zeros(0)

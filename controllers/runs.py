@@ -181,3 +181,32 @@ def record_checkpoint_kpis(folder: str | Path, agent: str, scenario: str = "kolk
         out.update(extra)
     (folder / "kpis.json").write_text(json.dumps(out, indent=2))
     return out
+
+
+SHIPPED_FILES = ("actor.pt", "config.json", "hyperparameters.json", "training_curve.png", "episodes.csv",
+                 "evaluations.csv")
+
+
+def ship_checkpoint(run_dir: str | Path, agent: str, scenario: str, summary: dict | None = None,
+                    dest: str | Path | None = None) -> Path:
+    """Copy a run's selected checkpoint into ``controllers/checkpoints/<scenario>/<agent>/`` (or ``dest``)
+    with its training record, and write the KPIs it evaluates to beside it (:func:`record_checkpoint_kpis`)."""
+    import shutil
+
+    from .drl import CHECKPOINTS
+
+    src = Path(run_dir)
+    dst = Path(dest) if dest else CHECKPOINTS / scenario / agent
+    dst.mkdir(parents=True, exist_ok=True)
+    for name in SHIPPED_FILES:
+        if (src / name).exists():
+            shutil.copy2(src / name, dst / name)
+    extra = {}
+    if summary:
+        extra["training"] = {k: summary.get(k) for k in ("seed", "episodes", "env_steps", "updates", "train_s",
+                                                         "env_steps_per_s", "selected_episode", "validation_dates")}
+        if summary.get("validation_kpis"):
+            extra["training"]["validation_cost_rs"] = summary["validation_kpis"]["cost_rs"]
+            extra["training"]["validation_tdis_kh"] = summary["validation_kpis"]["tdis_kh"]
+    record_checkpoint_kpis(dst, agent, scenario, extra=extra)
+    return dst

@@ -42,8 +42,8 @@ def test_ou_noise_is_seeded_and_mean_reverting():
     assert_allclose(xa[200:].std(), 0.3 / np.sqrt(0.15 * 1.85), rtol=0.2)
 
 
-@pytest.mark.parametrize("layout,features,dim", [("central", "paper", 11), ("central", "rich", 44),
-                                                 ("zone", "paper", 11), ("zone", "rich", 34)])
+@pytest.mark.parametrize("layout,features,dim", [("central", "paper", 11), ("central", "rich", 68),
+                                                 ("zone", "paper", 11), ("zone", "rich", 58)])
 def test_pure_task_dimensions_and_rotation(summer, layout, features, dim):
     task = make_task(summer, TaskConfig(layout=layout, features=features))
     assert task.obs_dim == dim
