@@ -192,3 +192,52 @@ def test_combo_paper_reward_terms(summer):
     u = 0.3 * res.price_rs_per_kwh[0]
     p_net = (res.hvac_kw[0] + res.non_hvac_kw[0] - res.pv_available_kw[0]) * 0.5
     assert r == pytest.approx(-p_net * u - 0.5 * (1.0 - 0.9), rel=1e-6)  # float32 reward
+
+
+def test_net_load_battery_never_discharges_beyond_the_estimated_net_load(summer):
+    task = make_task(summer, TaskConfig(layout="central", battery_mode="net_load"))
+    twin = BatchTwin(summer, 1)
+    obs, fc = twin.reset(np.random.default_rng(2))[0]
+    net = max(0.0, obs.hvac_kw + fc.non_hvac_kw[0] - fc.pv_kw[0])
+    sp = task.setpoints(np.array([-1.0] + [0.0] * 7), obs, fc)
+    assert sp.battery_kw == pytest.approx(-min(net, summer.params.battery.max_discharge_kw))
+    sp = task.setpoints(np.array([0.5] + [0.0] * 7), obs, fc)  # charging is the power map
+    assert sp.battery_kw == pytest.approx(0.5 * summer.params.battery.max_charge_kw)
+    power = make_task(summer, TaskConfig(layout="central", battery_mode="power"))
+    assert power.setpoints(np.array([-1.0] + [0.0] * 7), obs, fc).battery_kw == -15.0
+
+
+def test_soc_shaping_is_potential_based(summer):
+    """gamma Phi(s') - Phi(s), shared by the zones; off in the paper preset."""
+    task = make_task(summer, TaskConfig())
+    twin = BatchTwin(summer, 1)
+    rng = np.random.default_rng(0)
+    view = twin.reset(rng)[0]
+    sp = task.setpoints(np.zeros((7, 2)), *view)
+    nxt = twin.step([sp], rng).next_views[0]
+    f = task.shaping(view, nxt, 0.99)
+    expect = (0.99 * task.potential(*nxt) - task.potential(*view)) / 7 * task.cfg.reward_scale
+    assert f.shape == (7,) and f == pytest.approx(np.full(7, expect), rel=1e-5)
+    from controllers.ddpg import preset
+
+    paper = make_task(summer, preset("paper").task)
+    assert np.all(paper.shaping(view, nxt, 0.99) == 0.0)
+
+
+def test_td3_is_a_small_diff_of_ddpg():
+    import difflib
+    from pathlib import Path
+
+    here = Path(__file__).resolve().parents[1] / "controllers"
+    a = (here / "ddpg.py").read_text().splitlines()
+    b = (here / "td3.py").read_text().splitlines()
+    changed = [ln for ln in difflib.unified_diff(a, b, lineterm="", n=0) if ln[:1] in "+-" and ln[:3] not in "+++---"]
+    assert len(changed) < 80, len(changed)
+
+
+def test_tiny_combo_training_with_the_real_empc():
+    pytest.importorskip("controllers.mpc")
+    from bridge.learn_commands import run_train
+
+    s = run_train("combo", episodes=2, seed=0, test_days=1, **dict(TINY, validation_days=0))
+    assert s["test_kpis"]["slots"] == 48 and np.isfinite(s["test_kpis"]["cost_rs"])
