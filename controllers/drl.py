@@ -90,7 +90,7 @@ class LearnedSupervisor(Controller):
         self.actor = actor
         self.actor.eval()
         self.task = make_task(scenario, cfg, self._empc_factory)
-        self.task.reset(1, seed) if cfg.task == "combo" else self.task.reset(1)
+        self.task.reset(1, seed)
         self.horizon = max(FORECAST_SLOTS, cfg.empc_horizon)
 
     def act(self, observation: Observation, forecast: Forecast) -> Setpoints:

@@ -15,8 +15,15 @@ zone's airflow. Two layouts:
 * ``zone`` - the paper's: one policy shared by all zones, applied per zone to
   ``[SOC, v_t, T_all(i) rotated so that zone i comes first, T_delta(i), T_out]``; its action is
   ``[P_ESS share, mdot_i]`` and the zones' battery shares are summed (the mean of the shares in [-1, 1]
-  times the battery's power limit). Every zone's step is a transition of the shared policy.
+  maps to the battery power). Every zone's step is a transition of the shared policy. The default: it
+  beats the central policy on cost and comfort (docs/learning.md).
 * ``central`` - one policy over the whole building, action ``[P_ESS, mdot_1..mdot_n]``.
+
+Battery action: charging is the action times the charge limit; discharging (``battery_mode="net_load"``,
+default) covers that share of the net load (last slot's measured HVAC power plus forecast load minus
+forecast PV), so the battery never discharges into the grid at the selling price; ``"power"`` (the
+paper's) is the action times the discharge limit. Airflow: the action's range with a small dead band at
+each end maps to [min, max] flow, so that a tanh actor can switch a zone fully off.
 
 ``combo`` (scenario 2, the HVAC model known): the agent sets the battery power and tunes the eMPC's
 comfort weight w_c (w_E = 1 - w_c); the eMPC (``controllers.mpc.HvacEmpc``) computes the airflows with
@@ -24,8 +31,9 @@ those weights every slot. State ``[SOC, P_net, v_t, T_in, T_out, w_c, t_hat]``.
 
 Feature sets: ``paper`` is the paper's state exactly (scaled to order one); ``rich`` adds what a model
 predictive controller gets from its forecast: the price outlook (rank of the current price in the next
-24 h, the day's mean, the extremes of the next 12 h, the mean of the next 3 h), time to occupancy, the
-comfort band of the next slot, forecast PV, load and gains, outdoor temperature 1, 3 and 6 h ahead.
+6, 12 and 24 h, the day's mean, the extremes of the next 12 h, the mean of the next 3 h, and the next
+24 h hour by hour), time to occupancy, the comfort band of the next slot, forecast PV, load and gains,
+outdoor temperature 1, 3 and 6 h ahead.
 
 Diesel generator (both tasks): a documented rule, not an action - the rule controller's: only while
 islanded, when SOC < 0.3 or the net load exceeds the battery's discharge limit, at the net load left
@@ -45,6 +53,9 @@ Rewards (per slot, in Rs-like units, times ``reward_scale``)
   eMPC's comfort is what w_c trades), r^b the plant's SOC limits: a battery command beyond them is clipped
   by the plant and penalised by ``eps`` Rs per clipped kWh; the kappa penalties stay (they are zero when
   w_c is set absolutely within [w_min, w_max]).
+* With the ``env`` rewards, training adds the potential-based shaping gamma Phi(s') - Phi(s), Phi the
+  stored energy valued at the coming day's mean price (:meth:`Task.shaping`); it changes no optimal
+  policy and is not part of the logged returns.
 """
 
 from __future__ import annotations
@@ -248,8 +259,11 @@ class Task:
         self.cfg = cfg
         self.n = scenario.n_zones
 
-    def reset(self, batch: int) -> None:
-        """Start a run of ``batch`` buildings (per-building task state, e.g. Combo's w_c)."""
+    def reset(self, batch: int, seed: int | None = None) -> None:
+        """Start a run of ``batch`` buildings (per-building task state, e.g. Combo's w_c and eMPCs)."""
+
+    def reset_one(self, b: int, seed: int | None = None) -> None:
+        """Building ``b`` starts a new episode."""
 
     def state(self, obs: Observation, fc: Forecast, b: int = 0) -> np.ndarray:
         """(agents, obs_dim) float32 state of building ``b``."""

@@ -204,7 +204,7 @@ def train(hp: Hyperparameters, out: str | None = None, *, agent: str = "ddpg", p
         from tqdm import tqdm
 
         bar = tqdm(total=hp.episodes, desc=f"train {agent}", unit="ep", file=sys.stderr, dynamic_ncols=True)
-    task.reset(B, hp.seed) if hp.task.task == "combo" else task.reset(B)
+    task.reset(B, hp.seed)
     views = twin.reset(rng_env)
     obs = states_of(views)
     episode, env_steps, updates, eval_s = 0, 0, 0, 0.0
@@ -245,9 +245,8 @@ def train(hp: Hyperparameters, out: str | None = None, *, agent: str = "ddpg", p
             episode += B
             ret[:], cost[:], tdis[:] = 0.0, 0.0, 0.0
             noise.reset()
-            if hp.task.task == "combo":
-                for b in range(B):
-                    task.reset_one(b, hp.seed)
+            for b in range(B):
+                task.reset_one(b, hp.seed)
             obs = states_of(views)
             if bar is not None:
                 recent = [r["return"] for r in run.episodes[-50:]]
