@@ -71,3 +71,11 @@ def test_cli_train_json_and_table(tmp_path, capsys):
     assert rc == 0
     assert "env steps/s" in capsys.readouterr().out
     assert main(["train", "--agent", "ddpg", "--episodes", "0"]) == 2  # bad input: one line, no traceback
+
+
+def test_cli_compare_table(tmp_path, capsys):
+    rc = main(["compare", "--controllers", "rule,nope", "--days", "1", "--out", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert rc == 0 and "The paper's table" in out and "cost ratio to the oracle" in out and "missing: nope" in out
+    assert (tmp_path / "paper_table.md").exists()
+    assert main(["compare", "--controllers", "nope", "--days", "1"]) == 1  # nothing ran
