@@ -132,7 +132,8 @@ class _Problem:
                  criticality=None, setpoint_c: float = 24.0, comfort_weight: float = 50.0,
                  comfort_quadratic: float = 20.0, unserved_penalty: float = 200.0, throughput_cost: float = 0.05,
                  smooth_weight: float = 1e-3, tracking_weight: float = 0.02, cf_epsilon_k: float = 0.1,
-                 cf_scale: float = 20.0, steps: list[int] | None = None, input_weight: float = 0.0):
+                 cf_scale: float = 20.0, steps: list[int] | None = None, input_weight: float = 0.0,
+                 energy: str = "kwh"):
         self.m, self.h, self.integrated = model, int(horizon), integrated
         self.comfort = comfort
         if comfort == "criticality":
@@ -251,7 +252,10 @@ class _Problem:
                     mq_ref = ca.sum1(qref[:, k] / dref[:, k]) / model.cp
                     cost += pp["price"][k] * model.kf * (mq - mq_ref) ** 2 * hk[k]
         else:
-            cost += pp["wE"] * ca.dot(hk_dm, hvac)
+            # energy term: kWh (the paper's), or kWh weighted by the forecast price relative to its
+            # mean over the horizon ("priced": same scale, but cooling moves to the cheap hours)
+            weight = hk_dm if energy == "kwh" else hk_dm * pp["price"] / (ca.sum1(pp["price"]) / K + 1e-9)
+            cost += pp["wE"] * ca.dot(weight, hvac)
             if comfort == "tracking":
                 # the textbook linear-quadratic objective (tests against LQR theory use it)
                 w = ca.DM(cr)
@@ -655,6 +659,10 @@ class HvacEmpc(_MpcBase):
       where T meets the setpoint, scaled by 20; not convex, so solved with IPOPT. It rewards coming close
       to the setpoint at any one step rather than staying close, which is why it is not the default.
 
+    ``energy="kwh"`` (default, the paper's) weighs the HVAC energy as it is; ``energy="priced"`` weighs each
+    slot's energy by its forecast price relative to the horizon's mean (an extension: the same scale for
+    w_E, but the eMPC then moves cooling to the cheap hours, which the paper's eMPC cannot).
+
     ``set_weights(w_e, w_c)`` changes the parameters of the built problem: no rebuild.
     The battery and the generator follow the rule baseline's rules (``battery="rule"``) or stay idle
     (``battery="idle"``); a learning agent replaces them in scenario 2.
@@ -664,12 +672,15 @@ class HvacEmpc(_MpcBase):
     horizon = 12
 
     def __init__(self, horizon: int = 12, w_e: float = 0.5, w_c: float = 0.5, comfort: str | None = None,
-                 battery: str = "rule", **kw):
+                 battery: str = "rule", energy: str = "kwh", **kw):
         super().__init__(horizon=horizon, comfort=comfort, **kw)
         self.set_weights(w_e, w_c)
         if battery not in ("rule", "idle"):
             raise ValueError(f"empc: battery must be 'rule' or 'idle', got {battery!r}")
+        if energy not in ("kwh", "priced"):
+            raise ValueError(f"empc: energy must be 'kwh' or 'priced', got {energy!r}")
         self.battery_mode = battery
+        self.energy = energy
 
     def set_weights(self, w_e: float, w_c: float) -> None:
         for name, v in (("w_e", w_e), ("w_c", w_c)):
@@ -682,7 +693,7 @@ class HvacEmpc(_MpcBase):
         return _Problem(self.model, self.horizon, integrated=False,
                         solver="ipopt" if comfort == "criticality" else self.solver, comfort=comfort,
                         criticality=scenario.criticality, setpoint_c=scenario.comfort.setpoint_c,
-                        comfort_weight=self.comfort_weight)
+                        comfort_weight=self.comfort_weight, energy=self.energy)
 
     def airflows(self, observation: Observation, forecast: Forecast) -> np.ndarray:
         """The zone airflows for this slot with the current weights. [kg/s]"""

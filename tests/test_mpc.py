@@ -229,3 +229,16 @@ def test_bad_options_are_named():
         IntegratedMpc(horizon=1)
     with pytest.raises(ValueError, match="solver must be 'piqp' or 'ipopt'"):
         IntegratedMpc(solver="gurobi")
+
+
+def test_priced_empc_moves_cooling_to_cheap_hours(summer):
+    """The priced energy term is the eMPC's only way to see the price; it shifts cooling to cheap slots."""
+    days = summer.test_days[:1]
+    res = {}
+    for energy in ("kwh", "priced"):
+        traj = simulate(summer, HvacEmpc(energy=energy, battery="idle"), dates=days)
+        hvac, price = traj["hvac_kw"], traj["price_rs_per_kwh"]
+        res[energy] = float((hvac * price).sum() / hvac.sum())  # price paid per kWh of HVAC
+    assert res["priced"] < res["kwh"]
+    with pytest.raises(ValueError, match="empc: energy must be 'kwh' or 'priced'"):
+        HvacEmpc(energy="cheap")
