@@ -61,7 +61,7 @@ from .plant import Command, PlantState, step_slot
 from .scenario import Scenario, load_scenario
 from .world import World
 
-__all__ = ["MicrogridEnv", "MicrogridVectorEnv", "ActionMap", "register_envs", "OBS_EXTRA"]
+__all__ = ["MicrogridEnv", "MicrogridVectorEnv", "BatchCore", "ActionMap", "register_envs", "OBS_EXTRA"]
 
 OBS_EXTRA = 15
 
@@ -92,8 +92,12 @@ class ActionMap:
         return np.clip(np.concatenate([[b, g], f]), -1.0, 1.0)
 
 
-class _Core:
-    """A batch of buildings, each on its own date, stepped together."""
+class BatchCore:
+    """A batch of buildings, each on its own date, stepped together: the closed loop under both
+    environments. Public for training loops that need more than the Gymnasium API gives, e.g. the
+    end-of-day state before the vector environment's automatic reset: ``reset(rng, dates)``,
+    ``observe(at_midnight)``, ``step(action) -> (reward, truncated, SlotResult, discomfort_kh)``,
+    ``days`` (the dates episodes draw from), ``world``, ``state``."""
 
     def __init__(self, scenario: Scenario, n: int, split: str, comfort_weight: float, unserved_penalty: float,
                  randomize_initial: bool, forecast_error: str | None):
@@ -183,7 +187,7 @@ class MicrogridEnv(gym.Env):
                  randomize_initial: bool = True, forecast_error: str | None = None):
         super().__init__()
         sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
-        self.core = _Core(sc, 1, split, comfort_weight_rs_per_kh, unserved_penalty_rs_per_kwh,
+        self.core = BatchCore(sc, 1, split, comfort_weight_rs_per_kh, unserved_penalty_rs_per_kwh,
                           randomize_initial, forecast_error)
         n = sc.n_zones
         self.action_space = spaces.Box(-1.0, 1.0, (2 + n,), np.float32)
@@ -216,7 +220,7 @@ class MicrogridVectorEnv(gym.vector.VectorEnv):
                  comfort_weight_rs_per_kh: float = 10.0, unserved_penalty_rs_per_kwh: float = 50.0,
                  randomize_initial: bool = True, forecast_error: str | None = None):
         sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
-        self.core = _Core(sc, num_envs, split, comfort_weight_rs_per_kh, unserved_penalty_rs_per_kwh,
+        self.core = BatchCore(sc, num_envs, split, comfort_weight_rs_per_kh, unserved_penalty_rs_per_kwh,
                           randomize_initial, forecast_error)
         self.num_envs = num_envs
         n = sc.n_zones
