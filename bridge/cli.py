@@ -113,7 +113,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("simulate", help="closed loop in one process, print KPIs")
     s.add_argument("--scenario", default="kolkata-summer", help="shipped scenario name or path to a .toml")
-    s.add_argument("--controller", default="rule", help="rule, empc, mpc, oracle, combo, ddpg, td3")
+    s.add_argument("--controller", default="rule",
+                   help="rule, empc, empc-priced, mpc, oracle, combo, combo-priced, ddpg, td3")
     s.add_argument("--days", type=int, default=1, help="number of test days (from the first)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--json", action="store_true", help="print one JSON object")

@@ -21,8 +21,10 @@ __all__ = ["add_subcommands", "run_train", "run_compare", "paper_table", "format
 
 log = logging.getLogger("cotwin.learn")
 
-#: agent -> (algorithm module, task)
-AGENTS = {"ddpg": ("ddpg", "pure"), "td3": ("td3", "pure"), "combo": ("ddpg", "combo")}
+#: agent -> (algorithm module, task, task fields that differ from the preset's); each agent is also a
+#: controller of the same name (controllers/drl.py) with its shipped checkpoint under that name
+AGENTS = {"ddpg": ("ddpg", "pure", {}), "td3": ("td3", "pure", {}), "combo": ("ddpg", "combo", {}),
+          "combo-priced": ("ddpg", "combo", {"empc_energy": "priced"})}
 DEFAULT_COMPARE = "rule,empc,mpc,oracle,combo,ddpg,td3"
 PAPER_COLUMNS = (("power_kw", "hvac_power_mean_kw", "hvac_power_std_kw"),
                  ("temperature_c", "temperature_mean_c", "temperature_std_c"),
@@ -36,19 +38,21 @@ PAPER_COLUMNS = (("power_kw", "hvac_power_mean_kw", "hvac_power_std_kw"),
 def run_train(agent: str = "ddpg", scenario: str = "kolkata-summer", episodes: int | None = None, seed: int = 1,
               out: str | None = None, preset: str = "default", algo: str | None = None, progress: bool = False,
               test_days: int | None = None, empc_factory=None, on_eval=None, **overrides) -> dict:
-    """Train ``agent`` (ddpg, td3 or combo) and write the run folder ``out``; returns the summary dict
-    (with the trained ``actor``). ``overrides``: hyperparameters by name, task fields as ``task_<name>``."""
+    """Train ``agent`` (ddpg, td3, combo or combo-priced) and write the run folder ``out``; returns the summary
+    dict (with the trained ``actor``). ``overrides``: hyperparameters by name, task fields as ``task_<name>``
+    (they win over the agent's own task fields)."""
     import importlib
 
     if agent not in AGENTS:
         raise ValueError(f"agent must be one of {', '.join(AGENTS)}, got {agent!r}")
-    module, task = AGENTS[agent]
+    module, task, task_fields = AGENTS[agent]
     if algo is not None:
         if algo not in ("ddpg", "td3"):
             raise ValueError(f"algo must be ddpg or td3, got {algo!r}")
         module = algo
     alg = importlib.import_module(f"controllers.{module}")
-    over = {k: v for k, v in overrides.items() if v is not None}
+    over = {f"task_{k}": v for k, v in task_fields.items()}
+    over.update({k: v for k, v in overrides.items() if v is not None})
     if episodes is not None:
         over["episodes"] = episodes
     hp = alg.preset(preset, "combo" if task == "combo" else agent, seed=seed, scenario=scenario, **over)

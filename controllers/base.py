@@ -61,8 +61,8 @@ def register(cls):
 #: which module defines each shipped controller, so that building one imports only its family
 #: (the learning family pulls in torch, the MPC family CasADi)
 CONTROLLER_MODULES = {"rule": "controllers.rule", "mpc": "controllers.mpc", "empc": "controllers.mpc",
-                      "oracle": "controllers.mpc", "ddpg": "controllers.drl", "td3": "controllers.drl",
-                      "combo": "controllers.drl"}
+                      "empc-priced": "controllers.mpc", "oracle": "controllers.mpc", "ddpg": "controllers.drl",
+                      "td3": "controllers.drl", "combo": "controllers.drl", "combo-priced": "controllers.drl"}
 
 
 def make_controller(name: str, **options) -> Controller:

@@ -1,5 +1,6 @@
 """The learning supervisors as controllers: ``ddpg`` and ``td3`` (pure DRL, the paper's scenario 3) and
-``combo`` (DDPG tunes the HVAC eMPC's weights and runs the battery, scenario 2).
+``combo`` (DDPG tunes the HVAC eMPC's weights and runs the battery, scenario 2), whose shipped checkpoint
+tunes the paper's kWh eMPC; ``combo-priced`` is the same with the eMPC's energy term priced.
 
 Each loads a checkpoint folder - ``actor.pt`` (a torch state dict) and ``config.json`` (algorithm,
 hyperparameters and the task: state, action and reward definitions) - and acts with the actor,
@@ -25,8 +26,8 @@ from twin.interface import Observation, Setpoints
 from .base import Controller, register
 from .mdp import FORECAST_SLOTS, STATE_VERSION, TaskConfig, make_task
 
-__all__ = ["LearnedSupervisor", "DdpgController", "Td3Controller", "ComboController", "CHECKPOINTS",
-           "load_actor", "shipped_checkpoint"]
+__all__ = ["LearnedSupervisor", "DdpgController", "Td3Controller", "ComboController", "ComboPricedController",
+           "CHECKPOINTS", "load_actor", "shipped_checkpoint"]
 
 log = logging.getLogger(__name__)
 
@@ -130,3 +131,13 @@ class ComboController(LearnedSupervisor):
 
     name = "combo"
     agent = "combo"
+
+
+@register
+class ComboPricedController(LearnedSupervisor):
+    """Combo on the eMPC with its energy term priced (task ``empc_energy="priced"``, an extension of the
+    paper's Combo, whose eMPC minimises kWh): the shipped ``combo-priced`` checkpoint. The eMPC's energy
+    term is whatever the checkpoint's task records, so this class differs from ``combo`` only by name."""
+
+    name = "combo-priced"
+    agent = "combo-priced"

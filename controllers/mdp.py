@@ -27,7 +27,9 @@ each end maps to [min, max] flow, so that a tanh actor can switch a zone fully o
 
 ``combo`` (scenario 2, the HVAC model known): the agent sets the battery power and tunes the eMPC's
 comfort weight w_c (w_E = 1 - w_c); the eMPC (``controllers.mpc.HvacEmpc``) computes the airflows with
-those weights every slot. State ``[SOC, P_net, v_t, T_in, T_out, w_c, t_hat]``.
+those weights every slot. State ``[SOC, P_net, v_t, T_in, T_out, w_c, t_hat]``. The eMPC's energy term is
+the paper's kWh (``empc_energy="kwh"``, the ``combo`` agent) or price-weighted (``"priced"``, the
+``combo-priced`` agent).
 
 Feature sets: ``paper`` is the paper's state exactly (scaled to order one); ``rich`` adds what a model
 predictive controller gets from its forecast: the price outlook (rank of the current price in the next
@@ -134,6 +136,10 @@ class TaskConfig:
     """combo paper reward: selling price ratio, u_t = sigma v_t. [-]"""
     empc_horizon: int = 12
     """combo: the eMPC's horizon. [slots]"""
+    empc_energy: str = "kwh"
+    """combo: the eMPC's energy term, ``kwh`` (the paper's: HVAC energy as it is) or ``priced`` (each slot's
+    energy weighted by its forecast price relative to the horizon's mean; ``controllers.mpc.HvacEmpc``).
+    Checkpoints saved before this field existed load with ``kwh``, which is what they were trained on. [-]"""
     battery_mode: str = "net_load"
     """``power`` (the paper's: the action times the battery's power limit) or ``net_load`` (a discharge
     action covers that share of the net load, estimated from the last slot's measured HVAC power and the
@@ -151,7 +157,8 @@ class TaskConfig:
     def __post_init__(self) -> None:
         for name, allowed in (("task", ("pure", "combo")), ("layout", ("central", "zone")),
                               ("features", ("paper", "rich")), ("reward", ("paper", "env")),
-                              ("w_c_mode", ("absolute", "increment")), ("battery_mode", ("power", "net_load"))):
+                              ("w_c_mode", ("absolute", "increment")), ("battery_mode", ("power", "net_load")),
+                              ("empc_energy", ("kwh", "priced"))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"task.{name} must be one of {allowed}, got {getattr(self, name)!r}")
         if not 0.0 <= self.flow_deadband < 0.5:
@@ -421,7 +428,8 @@ class ComboTask(Task):
         from controllers.mpc import HvacEmpc
 
         w = self.cfg.w_c_initial
-        return HvacEmpc(horizon=self.cfg.empc_horizon, w_e=1.0 - w, w_c=w, battery="idle")
+        return HvacEmpc(horizon=self.cfg.empc_horizon, w_e=1.0 - w, w_c=w, battery="idle",
+                        energy=self.cfg.empc_energy)
 
     def reset(self, batch: int, seed: int | None = None) -> None:
         while len(self.empcs) < batch:

@@ -49,7 +49,7 @@ from twin.thermal import zone_transition
 from .base import Controller, register
 from .rule import RuleBasedController
 
-__all__ = ["MpcModel", "IntegratedMpc", "HvacEmpc", "Oracle", "QpResult", "flows_from_cooling"]
+__all__ = ["MpcModel", "IntegratedMpc", "HvacEmpc", "PricedHvacEmpc", "Oracle", "QpResult", "flows_from_cooling"]
 
 log = logging.getLogger(__name__)
 
@@ -722,6 +722,17 @@ class HvacEmpc(_MpcBase):
             return Setpoints(flow, 0.0, 0.0)
         rule = self.fallback_rule.act(observation, forecast)
         return Setpoints(flow, rule.battery_kw, rule.dg_kw)
+
+
+@register
+class PricedHvacEmpc(HvacEmpc):
+    """The HVAC eMPC with its energy term priced (``energy="priced"``), under its own name so that a
+    comparison can list it beside the paper's ``empc``: the fixed-weight baseline of ``combo-priced``."""
+
+    name = "empc-priced"
+
+    def __init__(self, horizon: int = 12, w_e: float = 0.5, w_c: float = 0.5, energy: str = "priced", **kw):
+        super().__init__(horizon=horizon, w_e=w_e, w_c=w_c, energy=energy, **kw)
 
 
 @register

@@ -79,3 +79,10 @@ def test_cli_compare_table(tmp_path, capsys):
     assert rc == 0 and "The paper's table" in out and "cost ratio to the oracle" in out and "missing: nope" in out
     assert (tmp_path / "paper_table.md").exists()
     assert main(["compare", "--controllers", "nope", "--days", "1"]) == 1  # nothing ran
+
+
+def test_compare_lists_the_priced_empc_beside_the_papers():
+    pytest.importorskip("controllers.mpc")
+    res = run_compare("kolkata-summer", "empc,empc-priced", days=1)
+    assert list(res["kpis"]) == ["empc", "empc-priced"] and not res["missing"]
+    assert res["kpis"]["empc-priced"]["cost_rs"] != res["kpis"]["empc"]["cost_rs"]

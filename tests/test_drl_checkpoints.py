@@ -24,15 +24,15 @@ def _mpc_available() -> bool:
     return True
 
 
-def test_default_scenario_ships_the_three_agents():
+def test_default_scenario_ships_the_four_agents():
     names = {p.name for p in FOLDERS if p.parent.name == "kolkata-summer"}
-    assert {"ddpg", "td3", "combo"} <= names, names
+    assert {"ddpg", "td3", "combo", "combo-priced"} <= names, names
 
 
 @pytest.mark.parametrize("folder", FOLDERS, ids=[f"{p.parent.name}/{p.name}" for p in FOLDERS])
 def test_shipped_checkpoint_reproduces_its_recorded_kpis(folder: Path):
     rec = json.loads((folder / "kpis.json").read_text())
-    if rec["agent"] == "combo" and not _mpc_available():
+    if rec["agent"].startswith("combo") and not _mpc_available():
         pytest.skip("combo needs controllers.mpc (the eMPC)")
     sc = load_scenario(rec["scenario"])
     dates = [dt.date.fromisoformat(d) for d in rec["check"]["dates"]]

@@ -241,3 +241,49 @@ def test_tiny_combo_training_with_the_real_empc():
 
     s = run_train("combo", episodes=2, seed=0, test_days=1, **dict(TINY, validation_days=0))
     assert s["test_kpis"]["slots"] == 48 and np.isfinite(s["test_kpis"]["cost_rs"])
+
+
+def test_combo_empc_energy_option_reaches_the_empc_and_old_configs_load_as_kwh(summer):
+    pytest.importorskip("controllers.mpc")
+    from controllers.mpc import HvacEmpc
+
+    old = TaskConfig(task="combo").to_dict()
+    del old["empc_energy"]  # a config.json written before the field existed
+    assert TaskConfig(**old).empc_energy == "kwh"
+    for energy in ("kwh", "priced"):
+        task = make_task(summer, TaskConfig(task="combo", empc_energy=energy))
+        task.reset(2, seed=0)
+        assert all(isinstance(e, HvacEmpc) and e.energy == energy and e.battery_mode == "idle" for e in task.empcs)
+    with pytest.raises(ValueError, match="task.empc_energy must be one of"):
+        TaskConfig(task="combo", empc_energy="cheap")
+
+
+def test_combo_priced_agent_records_its_energy_term_and_loads_by_name(tmp_path, summer):
+    """``combo-priced`` is ``combo`` with task ``empc_energy="priced"``: training writes it into config.json,
+    the controller of that name rebuilds the priced eMPC from it; ``combo`` stays the paper's kWh eMPC."""
+    pytest.importorskip("controllers.mpc")
+    from bridge.learn_commands import run_train
+    from controllers.base import make_controller
+
+    out = tmp_path / "combo-priced"
+    run_train("combo-priced", episodes=1, seed=0, out=str(out), empc_factory=FakeEmpc, test_days=0,
+              **dict(TINY, validation_days=0))
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["agent"] == "combo-priced" and cfg["task"]["task"] == "combo"
+    assert cfg["task"]["empc_energy"] == "priced"
+    ctrl = make_controller("combo-priced", checkpoint=str(out))
+    ctrl.reset(summer, 0)
+    assert ctrl.task.empcs[0].energy == "priced"
+    shipped = make_controller("combo")  # the paper-faithful Combo: its checkpoint predates the field
+    shipped.reset(summer, 0)
+    assert shipped.task.cfg.empc_energy == "kwh" and shipped.task.empcs[0].energy == "kwh"
+
+
+def test_empc_priced_is_the_empc_with_its_energy_priced():
+    pytest.importorskip("controllers.mpc")
+    from controllers.base import make_controller
+
+    e = make_controller("empc-priced")
+    assert (e.name, e.energy, e.w_e, e.w_c, e.battery_mode) == ("empc-priced", "priced", 0.5, 0.5, "rule")
+    assert make_controller("empc-priced", w_e=0.7, w_c=0.3).w_c == 0.3
+    assert make_controller("empc").energy == "kwh"
