@@ -49,7 +49,7 @@ def bench_simulate(scenario: str, repeats: int) -> dict:
     return {"day_s": min(times), "slot_ms": min(times) / len(traj) * 1e3, "slots": len(traj)}
 
 
-def bench_run(scenario: str, repeats: int, estimator: str, record: bool, tmp: Path) -> dict:
+def bench_run(scenario: str, repeats: int, estimator: str, record: bool, tmp: Path, codec: str = "json") -> dict:
     from bridge.launcher import RunOptions, run
 
     loops, starts, lat, transport, loop_ms, first = [], [], [], [], [], []
@@ -57,7 +57,7 @@ def bench_run(scenario: str, repeats: int, estimator: str, record: bool, tmp: Pa
     for i in range(repeats):
         r = run(RunOptions(scenario=scenario, controller="rule", estimator=estimator, sensor_noise=False,
                            no_record=not record, record=str(tmp / f"bench-{estimator}-{i}.rrd") if record else None,
-                           keep_samples=True, verbose=False))
+                           keep_samples=True, verbose=False, codec=codec))
         if not r["complete"]:
             raise RuntimeError(f"benchmark run {i} did not complete: {r.get('logs')}")
         b = r["buildings"]["b1"]
@@ -88,11 +88,14 @@ def main(argv=None) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="cotwin-bench-"))
     sim = bench_simulate(args.scenario, args.repeats)
     bare = bench_run(args.scenario, args.repeats, "none", False, tmp)
+    packed = bench_run(args.scenario, args.repeats, "none", False, tmp, codec="compact")
     full = None if args.no_full_chain else bench_run(args.scenario, max(1, args.repeats - 1), "kalman", True, tmp)
 
     rows = [("simulate (one process)", sim["slot_ms"], None, None, sim["day_s"], None),
             ("run: twin + rule controller", bare["slot_ms"], bare["latency_p50_ms"], bare["latency_p99_ms"],
-             bare["loop_s"], bare["startup_s"])]
+             bare["loop_s"], bare["startup_s"]),
+            ("run: twin + rule, compact codec", packed["slot_ms"], packed["latency_p50_ms"], packed["latency_p99_ms"],
+             packed["loop_s"], packed["startup_s"])]
     if full:
         rows.append(("run: + kalman estimator + recorder", full["slot_ms"], full["latency_p50_ms"],
                      full["latency_p99_ms"], full["loop_s"], full["startup_s"]))
@@ -108,6 +111,9 @@ def main(argv=None) -> int:
     print(f"measurement-to-command latency, slots 1..47 of every repeat: p50 {bare['latency_p50_ms']:.2f} ms, "
           f"p99 {bare['latency_p99_ms']:.2f} ms; less the controller's act time: p50 {bare['transport_p50_ms']:.2f} "
           f"ms, p99 {bare['transport_p99_ms']:.2f} ms")
+    print(f"with the compact codec (packed float64 arrays): per slot {packed['slot_ms'] - sim['slot_ms']:.2f} ms over "
+          f"simulate; less the controller's act time: p50 {packed['transport_p50_ms']:.2f} ms, "
+          f"p99 {packed['transport_p99_ms']:.2f} ms")
     print(f"first slot of a run (first-call costs in both processes): {bare['first_slot_latency_ms']:.2f} ms "
           f"(median); p99 over all slots {bare['latency_p99_all_slots_ms']:.2f} ms")
     out = {"scenario": args.scenario, "slots": sim["slots"], "repeats": args.repeats,
@@ -117,7 +123,11 @@ def main(argv=None) -> int:
            "p50_transport_ms": bare["transport_p50_ms"], "p99_transport_ms": bare["transport_p99_ms"],
            "first_slot_latency_ms": bare["first_slot_latency_ms"],
            "p99_latency_all_slots_ms": bare["latency_p99_all_slots_ms"],
-           "lockstep_day_s": bare["loop_s"], "startup_s": bare["startup_s"]}
+           "lockstep_day_s": bare["loop_s"], "startup_s": bare["startup_s"],
+           "compact_overhead_per_slot_ms": packed["slot_ms"] - sim["slot_ms"],
+           "compact_p50_transport_ms": packed["transport_p50_ms"],
+           "compact_p99_transport_ms": packed["transport_p99_ms"],
+           "compact_p99_latency_ms": packed["latency_p99_ms"]}
     if full:
         out.update({"full_chain_slot_ms": full["slot_ms"], "full_chain_p50_latency_ms": full["latency_p50_ms"],
                     "full_chain_p99_latency_ms": full["latency_p99_ms"], "full_chain_day_s": full["loop_s"],

@@ -80,7 +80,7 @@ def cmd_run(args) -> int:
     opts = RunOptions(scenario=args.scenario, controller=args.controller, options=_controller_options(args),
                       days=args.days, seed=args.seed, record=args.record, no_record=args.no_record,
                       estimator=args.estimator, buildings=args.buildings, site=args.site, listen=args.listen,
-                      connect=args.connect, mode=args.mode, clock=args.clock, speed=args.speed,
+                      connect=args.connect, mode=args.mode, codec=args.codec, clock=args.clock, speed=args.speed,
                       timeout_s=args.timeout, sensor_noise=not args.no_sensor_noise,
                       forecast_error=args.forecast_error, log_dir=args.log_dir, progress=not args.json,
                       serve=args.serve)

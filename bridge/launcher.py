@@ -58,6 +58,8 @@ class RunOptions:
     listen: list[str] = field(default_factory=list)
     connect: list[str] = field(default_factory=list)
     mode: str = "peer"
+    codec: str = "json"
+    """How every process publishes numeric arrays: json lists or compact packed arrays."""
     clock: str = "lockstep"
     speed: float = 1.0
     timeout_s: float = 30.0
@@ -150,8 +152,9 @@ def stop_processes(procs: list[Proc], timeout: float = 10.0) -> dict[str, int | 
     return {p.name: p.wait(timeout) for p in procs}
 
 
-def _zenoh_argv(listen: list[str], connect: list[str], mode: str, site: str, building: str | None) -> list[str]:
-    argv = ["--site", site, "--mode", mode]
+def _zenoh_argv(listen: list[str], connect: list[str], mode: str, site: str, building: str | None,
+                codec: str = "json") -> list[str]:
+    argv = ["--site", site, "--mode", mode, "--codec", codec]
     if building is not None:
         argv += ["--building", building]
     for ep in listen:
@@ -217,8 +220,9 @@ class Mesh:
     """Hands out endpoints: each new process listens on a fresh loopback port and connects to every
     process started before it (plus the user's ``--connect``); in client mode only to the routers."""
 
-    def __init__(self, mode: str, connect: list[str]):
+    def __init__(self, mode: str, connect: list[str], codec: str = "json"):
         self.mode = mode
+        self.codec = codec
         self.extra = list(connect)
         self.listening: list[str] = []
 
@@ -240,17 +244,20 @@ def start_helpers(mesh: Mesh, *, site: str, buildings: list[str], record: Path |
     if record is not None:
         ls, cn = mesh.endpoints()
         argv = ["record", "--out", str(record)] + (["--serve"] if serve else [])
-        procs.append(Proc("recorder", None, argv + _zenoh_argv(ls, cn, mesh.mode, site, None), log_dir, verbose))
+        zargs = _zenoh_argv(ls, cn, mesh.mode, site, None, mesh.codec)
+        procs.append(Proc("recorder", None, argv + zargs, log_dir, verbose))
     for b in buildings:
         if estimator != "none":
             ls, cn = mesh.endpoints()
             argv = ["estimate", "--estimator", estimator] + scen
-            procs.append(Proc("estimator", b, argv + _zenoh_argv(ls, cn, mesh.mode, site, b), log_dir, verbose))
+            zargs = _zenoh_argv(ls, cn, mesh.mode, site, b, mesh.codec)
+            procs.append(Proc("estimator", b, argv + zargs, log_dir, verbose))
         if controller is not None:
             ls, cn = mesh.endpoints()
             argv = ["control", "--controller", controller, "--seed", str(seed),
                     "--source", "measurement" if estimator == "none" else "estimate"] + ctrl_argv + scen
-            procs.append(Proc("controller", b, argv + _zenoh_argv(ls, cn, mesh.mode, site, b), log_dir, verbose))
+            zargs = _zenoh_argv(ls, cn, mesh.mode, site, b, mesh.codec)
+            procs.append(Proc("controller", b, argv + zargs, log_dir, verbose))
     return procs
 
 
@@ -310,7 +317,7 @@ def run(opts: RunOptions) -> dict:
                     "buildings": {}, "complete": False}
     if note:
         result["note"] = note
-    mesh = Mesh(opts.mode, opts.connect)
+    mesh = Mesh(opts.mode, opts.connect, opts.codec)
     my_listen, my_connect = mesh.endpoints()
     session = zenoh.open(zenoh_config(my_listen + list(opts.listen), my_connect, opts.mode))
     watcher = _Watcher(session, opts.site, len(dates) * sc.params.slots_per_day * len(buildings), opts.progress)
@@ -334,7 +341,8 @@ def run(opts: RunOptions) -> dict:
                 argv.append("--no-sensor-noise")
             if opts.forecast_error:
                 argv += ["--forecast-error", opts.forecast_error]
-            twins[b] = Proc("twin", b, argv + _zenoh_argv(ls, cn, opts.mode, opts.site, b), log_dir, opts.verbose)
+            zargs = _zenoh_argv(ls, cn, opts.mode, opts.site, b, opts.codec)
+            twins[b] = Proc("twin", b, argv + zargs, log_dir, opts.verbose)
             procs.append(twins[b])
         log.info("run: %d processes, logs in %s", len(procs), log_dir)
 

@@ -210,12 +210,28 @@ def add_zenoh_args(p, *, building: bool = True) -> None:
     g.add_argument("--mode", choices=["peer", "client"], default="peer",
                    help="peer (default, peer-to-peer) or client (through a Zenoh router given by --connect)")
     g.add_argument("--site", default=DEFAULT_SITE, help=f"site id (default {DEFAULT_SITE})")
+    g.add_argument("--codec", choices=["json", "compact"], default="json",
+                   help="how this process publishes numeric arrays: plain JSON lists (default) or packed "
+                        "base64 float64 (compact; every process decodes both)")
     if building:
         g.add_argument("--building", default=DEFAULT_BUILDING, help=f"building id (default {DEFAULT_BUILDING})")
 
 
 def zenoh_options(args) -> dict:
+    set_codec(getattr(args, "codec", "json"))
     return dict(listen=list(args.listen), connect=list(args.connect), mode=args.mode)
+
+
+#: how this process publishes (one process, one choice): see :func:`bridge.messages.encode`
+_COMPACT = False
+
+
+def set_codec(name: str) -> None:
+    """Publish with the ``json`` (plain lists) or ``compact`` (packed arrays) form from now on."""
+    global _COMPACT
+    if name not in ("json", "compact"):
+        raise ValueError(f"codec must be 'json' or 'compact', got {name!r}")
+    _COMPACT = name == "compact"
 
 
 @dataclass
@@ -313,7 +329,7 @@ class NodeBase:
     def put(self, key: str, msg: Message | bytes) -> float:
         """Publish; returns time.perf_counter() just before the payload was handed to Zenoh."""
         self.declare(key)
-        payload = msg if isinstance(msg, bytes) else encode(msg)
+        payload = msg if isinstance(msg, bytes) else encode(msg, compact=_COMPACT)
         t = time.perf_counter()
         self._pubs[key].put(payload)
         return t

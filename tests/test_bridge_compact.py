@@ -1,0 +1,71 @@
+"""The compact form of the codec: packed float64 arrays decode to exactly what the plain JSON lists do."""
+
+from __future__ import annotations
+
+import base64
+import json
+
+import numpy as np
+import pytest
+from hypothesis import given
+from test_bridge_messages import ALL  # the message strategies of the codec tests
+
+from bridge.messages import MessageError, decode, encode
+
+
+@given(ALL)
+def test_compact_and_plain_forms_decode_to_the_same_message(msg):
+    plain = decode(encode(msg))
+    packed = encode(msg, compact=True)
+    assert decode(packed) == plain == msg
+    assert json.loads(packed)["schema"] == 1
+
+
+def _forecast_payload():
+    from bridge.convert import forecast_to_msg
+    from bridge.messages import header_for
+    from twin.scenario import load_scenario
+    from twin.sim import Simulator
+
+    sc = load_scenario("kolkata-summer")
+    sim = Simulator(sc, sc.test_days[:1])
+    msg = forecast_to_msg(sim.forecast(48), header_for("kolkata", "b1", sc.test_days[0], 0, 0, 1800,
+                                                       sc.test_days[0]))
+    return msg, json.loads(encode(msg, compact=True))
+
+
+def test_compact_forecast_is_smaller_and_exact():
+    msg, body = _forecast_payload()
+    assert set(body["solar_gains_kw"]) == {"f8", "shape"} and body["solar_gains_kw"]["shape"] == [48, 7]
+    assert len(json.dumps(body)) < 0.85 * len(encode(msg))
+    back = decode(json.dumps(body).encode(), kind="forecast", n_zones=7)
+    assert back.solar_gains_kw == msg.solar_gains_kw  # bit for bit
+
+
+def _packed(a):
+    a = np.asarray(a, "<f8")
+    return {"f8": base64.b64encode(a.tobytes()).decode(), "shape": list(a.shape)}
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("outdoor_c", {"f8": "!!!", "shape": [48]}, r"outdoor_c.f8 is not valid base64"),
+    ("outdoor_c", {"f8": _packed(np.zeros(3))["f8"], "shape": [48]}, r"outdoor_c.f8 holds 24 bytes"),
+    ("outdoor_c", _packed(np.zeros(47)), r"outdoor_c must hold 48 values, got 47"),
+    ("outdoor_c", _packed(np.full(48, np.nan)), r"outdoor_c must be finite"),
+    ("ghi_w_m2", _packed(np.full(48, -5.0)), r"ghi_w_m2 must be in \[0, 2000\]"),
+    ("solar_gains_kw", _packed(np.zeros((48, 6))), r"solar_gains_kw rows must hold 7 values, got 6"),
+    ("solar_gains_kw", _packed(np.zeros(48)), r"solar_gains_kw.shape must be 2 sizes"),
+    ("pv_kw", {"f8": "", "shape": [48], "extra": 1}, r"pv_kw must be a list or a packed array"),
+])
+def test_malformed_packed_arrays_are_rejected_by_name(field, value, match):
+    _, body = _forecast_payload()
+    body[field] = value
+    with pytest.raises(MessageError, match=match):
+        decode(json.dumps(body).encode(), kind="forecast", n_zones=7)
+
+
+def test_compact_encoding_refuses_non_finite_numbers():
+    msg, _ = _forecast_payload()
+    msg.outdoor_c[3] = float("nan")
+    with pytest.raises(ValueError, match="outdoor_c holds a non-finite number"):
+        encode(msg, compact=True)
