@@ -69,3 +69,20 @@ def test_compact_encoding_refuses_non_finite_numbers():
     msg.outdoor_c[3] = float("nan")
     with pytest.raises(ValueError, match="outdoor_c holds a non-finite number"):
         encode(msg, compact=True)
+
+
+def test_a_lockstep_day_with_the_compact_codec_gives_the_kpis_of_simulate():
+    """Real processes on loopback, every one publishing packed arrays: the transport still changes nothing."""
+    from bridge.launcher import RunOptions, run
+    from controllers.rule import RuleBasedController
+    from twin.kpi import compute_kpis
+    from twin.scenario import load_scenario
+    from twin.sim import simulate
+
+    r = run(RunOptions(scenario="kolkata-summer", controller="rule", estimator="none", sensor_noise=False,
+                       no_record=True, codec="compact", verbose=False))
+    assert r["complete"]
+    live = r["buildings"]["b1"]["kpis"]
+    ref = compute_kpis(simulate(load_scenario("kolkata-summer"), RuleBasedController(), days=1))
+    for k in ("cost_rs", "tdis_kh", "energy_kwh", "battery_throughput_kwh", "paper_rmse_k"):
+        assert live[k] == pytest.approx(ref[k], rel=1e-12), k
