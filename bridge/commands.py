@@ -84,19 +84,22 @@ def cmd_run(args) -> int:
                       timeout_s=args.timeout, sensor_noise=not args.no_sensor_noise,
                       forecast_error=args.forecast_error, log_dir=args.log_dir, progress=not args.json,
                       serve=args.serve)
+    return _launch("run", run, opts, format_run, args.json, ok=lambda r: bool(r.get("complete")))
+
+
+def _launch(name: str, job, opts, fmt, as_json: bool, ok=lambda r: True) -> int:
+    """Run a multi-process job: a process that could not start, or Ctrl-C, is a one-line message (the
+    processes are stopped either way); the result prints as a table or JSON."""
     try:
-        result = run(opts)
+        result = job(opts)
     except RuntimeError as e:  # a process that could not start: its log tail says why
-        print(f"cotwin run: error: {e}", file=sys.stderr)
+        print(f"cotwin {name}: error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print("cotwin run: interrupted; the processes were stopped", file=sys.stderr)
+        print(f"cotwin {name}: interrupted; the processes were stopped", file=sys.stderr)
         return 130
-    if args.json:
-        print(json.dumps(result, default=str))
-    else:
-        print(format_run(result))
-    return 0 if result.get("complete") else 1
+    print(json.dumps(result, default=str) if as_json else fmt(result))
+    return 0 if ok(result) else 1
 
 
 def cmd_inspect(args) -> int:
@@ -118,19 +121,7 @@ def cmd_replay(args) -> int:
                          seed=args.seed, estimator=args.estimator, launch=not args.external, site=args.site,
                          listen=args.listen, connect=args.connect, mode=args.mode, log_dir=args.log_dir,
                          scenario=args.scenario)
-    try:
-        result = replay(opts)
-    except RuntimeError as e:
-        print(f"cotwin replay: error: {e}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print("cotwin replay: interrupted; the processes were stopped", file=sys.stderr)
-        return 130
-    if args.json:
-        print(json.dumps(result, default=str))
-    else:
-        print(format_replay(result))
-    return 0
+    return _launch("replay", replay, opts, format_replay, args.json)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -75,6 +75,8 @@ from twin.plant import PlantState, SlotResult
 from twin.scenario import Scenario
 from twin.thermal import hvac_power_kw
 
+from .rule import dg_rule
+
 __all__ = [
     "TaskConfig", "Task", "PureTask", "ComboTask", "make_task", "BatchTwin", "dg_rule", "observation_of",
     "FORECAST_SLOTS", "STATE_VERSION",
@@ -224,20 +226,6 @@ def next_band(fc: Forecast) -> tuple[float, float]:
     return float(fc.comfort_lower_c[k]), float(fc.comfort_upper_c[k])
 
 
-def dg_rule(obs: Observation, fc: Forecast, params, net_kw: float, soc_on: float = 0.3) -> float:
-    """The generator command of the rule controller: off while the grid is up; islanded, on when the SOC is
-    below ``soc_on`` (then at the net load) or the net load exceeds the battery's discharge limit (then at
-    the excess), within [min_kw, rated_kw]. [kW]"""
-    if obs.grid_available:
-        return 0.0
-    bt, ds = params.battery, params.diesel
-    if obs.soc < soc_on:
-        return float(np.clip(net_kw, ds.min_kw, ds.rated_kw))
-    if net_kw > bt.max_discharge_kw:
-        return float(np.clip(net_kw - bt.max_discharge_kw, ds.min_kw, ds.rated_kw))
-    return 0.0
-
-
 def expected_hvac_kw(obs: Observation, flow_kg_s: np.ndarray, params) -> float:
     """HVAC power the airflows will draw at the current zone temperatures (fan + chiller). [kW]"""
     fan, ch = hvac_power_kw(np.asarray(obs.zone_temperature_c, float)[None, :], np.asarray(flow_kg_s)[None, :],
@@ -250,6 +238,13 @@ def expected_hvac_kw(obs: Observation, flow_kg_s: np.ndarray, params) -> float:
 
 class Task:
     """Base of the two tasks: state, action -> setpoints, reward. ``agents`` rows per building."""
+
+    def _dg_kw(self, obs: Observation, fc: Forecast, flow) -> float:
+        """The generator by the documented rule (off while the grid is up), on the net load these airflows make."""
+        if obs.grid_available:
+            return 0.0
+        net = fc.non_hvac_kw[0] + expected_hvac_kw(obs, flow, self.params) - fc.pv_kw[0]
+        return dg_rule(obs, fc, self.params, net)
 
     cfg: TaskConfig
     obs_dim: int
@@ -381,12 +376,7 @@ class PureTask(Task):
         d = self.cfg.flow_deadband
         frac = np.clip((0.5 * (fa + 1.0) - d) / (1.0 - 2.0 * d), 0.0, 1.0)
         flow = self.flow_lo + frac * (self.flow_hi - self.flow_lo)
-        battery = self._battery_kw(bat, obs, fc)
-        dg = 0.0
-        if not obs.grid_available:
-            net = fc.non_hvac_kw[0] + expected_hvac_kw(obs, flow, self.params) - fc.pv_kw[0]
-            dg = dg_rule(obs, fc, self.params, net)
-        return Setpoints(flow, battery, dg)
+        return Setpoints(flow, self._battery_kw(bat, obs, fc), self._dg_kw(obs, fc, flow))
 
     def reward(self, res, b, disc_zone_kh, start_obs):
         c = self.cfg
@@ -471,12 +461,7 @@ class ComboTask(Task):
             flow = np.asarray(empc.airflows(obs, fc), float)
         else:
             flow = np.asarray(empc.act(obs, fc).flow_kg_s, float)
-        battery = self._battery_kw(a[0], obs, fc)
-        dg = 0.0
-        if not obs.grid_available:
-            net = fc.non_hvac_kw[0] + expected_hvac_kw(obs, flow, self.params) - fc.pv_kw[0]
-            dg = dg_rule(obs, fc, self.params, net)
-        return Setpoints(flow, battery, dg)
+        return Setpoints(flow, self._battery_kw(a[0], obs, fc), self._dg_kw(obs, fc, flow))
 
     def reward(self, res, b, disc_zone_kh, start_obs):
         c = self.cfg

@@ -10,7 +10,21 @@ from twin.interface import Observation, Setpoints
 
 from .base import Controller, register
 
-__all__ = ["RuleBasedController"]
+__all__ = ["RuleBasedController", "dg_rule"]
+
+
+def dg_rule(obs: Observation, fc: Forecast, params, net_kw: float, soc_on: float = 0.3) -> float:
+    """The generator command of the rule: off while the grid is up; islanded, on when the SOC is below
+    ``soc_on`` (then at the net load) or the net load exceeds the battery's discharge limit (then at the
+    excess), within [min_kw, rated_kw]. [kW]"""
+    if obs.grid_available:
+        return 0.0
+    bt, ds = params.battery, params.diesel
+    if obs.soc < soc_on:
+        return float(np.clip(net_kw, ds.min_kw, ds.rated_kw))
+    if net_kw > bt.max_discharge_kw:
+        return float(np.clip(net_kw - bt.max_discharge_kw, ds.min_kw, ds.rated_kw))
+    return 0.0
 
 
 @register
@@ -66,11 +80,8 @@ class RuleBasedController(Controller):
         price = forecast.price_rs_per_kwh[0]
         dg = 0.0
         if not observation.grid_available:
-            battery = -net
-            if observation.soc < self.dg_soc_on or net > bt.max_discharge_kw:
-                dg = float(np.clip(net if observation.soc < self.dg_soc_on else net - bt.max_discharge_kw,
-                                   p.diesel.min_kw, p.diesel.rated_kw))
-                battery = dg - net
+            dg = dg_rule(observation, forecast, p, net, self.dg_soc_on)
+            battery = dg - net
         elif not forecast.grid_available[: 6].all():
             battery = bt.max_charge_kw
         elif net < 0:

@@ -21,6 +21,7 @@ from numpy.testing import assert_allclose, assert_array_equal
 
 from twin import _data
 from twin.weather import (
+    _ARRAY_FIELDS,
     CLEARSKY_INDEX_BOUNDS,
     MONSOON_MONTHS,
     Site,
@@ -237,16 +238,7 @@ def test_anomaly_persists_across_new_year():
 def _assert_same_weather(a: WeatherDay, b: WeatherDay):
     assert a.date == b.date and a.step_s == b.step_s and a.source == b.source
     assert a.clearsky_index == b.clearsky_index
-    for name in (
-        "outdoor_temperature_c",
-        "ghi_w_m2",
-        "dni_w_m2",
-        "dhi_w_m2",
-        "dni_extra_w_m2",
-        "solar_zenith_deg",
-        "solar_azimuth_deg",
-        "clearsky_ghi_w_m2",
-    ):
+    for name in _ARRAY_FIELDS:
         assert_array_equal(getattr(a, name), getattr(b, name))
 
 
