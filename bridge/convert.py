@@ -22,14 +22,17 @@ __all__ = ["forecast_to_msg", "forecast_from_msg", "observation_from", "estimato
 _FORECAST_ARRAYS = ("outdoor_c", "ghi_w_m2", "pv_kw", "solar_gains_kw", "internal_gains_kw", "non_hvac_kw",
                     "price_rs_per_kwh", "sell_price_rs_per_kwh", "grid_available", "occupied", "comfort_lower_c",
                     "comfort_upper_c")
+#: optional series (a publisher may leave them out): the weather a model computes its own gains from
+_FORECAST_OPTIONAL = ("facade_irradiance_w_m2", "occupancy")
 #: Observation field <- LastSlot field (means over the previous slot)
 METER_FIELDS = {"pv_kw": "pv_available_kw", "hvac_kw": "hvac_kw", "non_hvac_kw": "non_hvac_kw",
                 "battery_kw": "battery_kw", "grid_import_kw": "grid_import_kw", "grid_export_kw": "grid_export_kw"}
 
 
 def forecast_to_msg(fc: Forecast, header: dict) -> ForecastMsg:
+    optional = {k: np.asarray(getattr(fc, k)).tolist() for k in _FORECAST_OPTIONAL if getattr(fc, k) is not None}
     return ForecastMsg(**header, horizon=int(fc.horizon), error=str(fc.error),
-                       **{k: np.asarray(getattr(fc, k)).tolist() for k in _FORECAST_ARRAYS})
+                       **{k: np.asarray(getattr(fc, k)).tolist() for k in _FORECAST_ARRAYS}, **optional)
 
 
 def forecast_from_msg(msg: ForecastMsg, horizon: int | None = None) -> Forecast:
@@ -39,6 +42,9 @@ def forecast_from_msg(msg: ForecastMsg, horizon: int | None = None) -> Forecast:
     for k in _FORECAST_ARRAYS:
         kind = bool if k in ("grid_available", "occupied") else float
         arrays[k] = np.asarray(getattr(msg, k), dtype=kind)[:h]
+    for k in _FORECAST_OPTIONAL:
+        v = getattr(msg, k)
+        arrays[k] = None if v is None else np.asarray(v, float)[:h]
     return Forecast(date=dt.date.fromisoformat(msg.date), slot=msg.slot_of_day, horizon=h, slot_s=msg.slot_s,
                     error=msg.error, **arrays)
 
@@ -106,6 +112,7 @@ def estimator_input(meas: Measurement, previous: Measurement | None, previous_fo
         g = np.asarray(previous_forecast.solar_gains_kw[0], float) + np.asarray(previous_forecast.internal_gains_kw[0],
                                                                                  float)
         out["gains_forecast_kw"] = g.tolist()
+        out["forecast"] = forecast_from_msg(previous_forecast, 1)  # a model's own gains come from its weather
     return out
 
 

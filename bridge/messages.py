@@ -275,6 +275,10 @@ class ForecastMsg(Message, tag="forecast"):
     occupied: Bools
     comfort_lower_c: _series(Temperature)
     comfort_upper_c: _series(Temperature)
+    facade_irradiance_w_m2: _matrix(Irradiance) | None = None
+    """Irradiance on vertical planes facing N, E, S, W, horizon x 4 (a model's solar gains come from it). [W/m2]"""
+    occupancy: _series(Fraction) | None = None
+    """The schedule's occupied share (a model's internal gains come from it). [-]"""
 
 
 class Estimate(Message, tag="estimate"):
@@ -566,6 +570,16 @@ def _check_forecast(m: ForecastMsg, ctx: Context) -> None:
         v = getattr(m, name)
         if len(v) != h:
             raise MessageError(f"{name} must hold {h} values (the horizon), got {len(v)}")
+    if m.occupancy is not None and len(m.occupancy) != h:
+        raise MessageError(f"occupancy must hold {h} values (the horizon), got {len(m.occupancy)}")
+    f = m.facade_irradiance_w_m2
+    if f is not None:
+        if len(f) != h:
+            raise MessageError(f"facade_irradiance_w_m2 must hold {h} rows (the horizon), got {len(f)}")
+        bad = next((i for i, row in enumerate(f) if len(row) != 4), None)
+        if bad is not None:
+            raise MessageError(f"facade_irradiance_w_m2[{bad}] must hold 4 values (facades N, E, S, W), got "
+                               f"{len(f[bad])}")
     n = _rows("solar_gains_kw", m.solar_gains_kw, h, ctx.n_zones)
     _rows("internal_gains_kw", m.internal_gains_kw, h, n)
     if n == 0:

@@ -42,7 +42,8 @@ class Controller(abc.ABC):
     def reset(self, scenario: Scenario, seed: int | None = None) -> None:
         """Prepare for a run on ``scenario``; called before the first ``act``."""
         self.scenario = scenario
-        self.params = scenario.params
+        self.params = controller_model(scenario)
+        """The plant model this controller is told (never the plant's truth unless they are the same)."""
         self.seed = seed
         self.horizon = self.forecast_slots(scenario.params)
         self.diagnostics = {}
@@ -63,9 +64,12 @@ class Controller(abc.ABC):
 
 
 def controller_model(scenario: Scenario):
-    """The plant model a model-based controller or estimator is given for ``scenario``: the parameters
-    every MPC, the oracle and the Kalman filter build from (by default the plant's own)."""
-    return scenario.params
+    """The plant model a controller or estimator is given for ``scenario``: what the scenario's ``[model]``
+    tells the controllers (multipliers on the plant's parameters, or a model file that ``cotwin calibrate``
+    wrote, ``--model``), by default the plant's own parameters. The one place every controller, the MPC
+    family and the Kalman filter take their model from. The oracle alone is given the truth
+    (:attr:`Scenario.params`): it is the yardstick, not a controller a site could run."""
+    return scenario.model_params if scenario.model_params is not None else scenario.params
 
 
 def make_controller(name: str, **options) -> Controller:

@@ -50,6 +50,7 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 
 from twin.battery import soc_affine
+from twin.forecast import model_gains_kw
 from twin.interface import Observation
 from twin.params import PlantParams
 from twin.zones import zone_input_k_s, zone_transition
@@ -318,7 +319,9 @@ class ZoneEstimator:
             ``outdoor_temperature_c`` (over the previous slot [C]; the reading at the slot boundary
             will do: 1 K of error over one slot moves a zone by 0.02-0.045 K); ``battery_kw`` (mean
             over the previous slot, + charging [kW], default 0); ``gains_forecast_kw`` (n, the nominal
-            gains of the previous slot [kW], default 0, which leaves the whole gain to ``d``).
+            gains of the previous slot [kW], default 0, which leaves the whole gain to ``d``); ``forecast``
+            (the :class:`twin.forecast.Forecast` of the previous slot: if given, the gains are this filter's
+            model's, :func:`twin.forecast.model_gains_kw` of its lead 0, instead of ``gains_forecast_kw``).
             ``flow_kg_s`` and ``outdoor_temperature_c`` may be absent on the first call after a reset.
 
         Returns
@@ -333,6 +336,9 @@ class ZoneEstimator:
             raise RuntimeError("estimator: call reset() before update()")
         n = self.n
         m = _parse_measurement(measurement, n, need_inputs=not self._first)
+        fc = measurement.get("forecast")
+        if fc is not None:  # the slot just past as forecast: the gains by this filter's own model
+            m["gains_forecast_kw"] = model_gains_kw(fc, self.params.building, self.scenario.loads)[0]
         if not self._first:
             f, u = slot_model(self.params, m["flow_kg_s"], m["outdoor_temperature_c"], m["gains_forecast_kw"],
                               m["battery_kw"])

@@ -61,7 +61,7 @@ from twin import diesel as dgen
 from twin import grid as grd
 from twin import hvac as hv
 from twin import zones
-from twin.forecast import Forecast
+from twin.forecast import Forecast, model_gains_kw
 from twin.interface import Observation, Setpoints
 from twin.params import PlantParams
 from twin.scenario import Scenario
@@ -530,9 +530,14 @@ class _MpcBase(Controller):
         self.back_off_k = float(back_off_k)
         """The band the MPC plans for, tightened by this at both edges (a margin for forecast error). [K]"""
 
+    def _model_of(self, scenario: Scenario) -> PlantParams:
+        """The model this controller plans with: the one the scenario tells controllers."""
+        return controller_model(scenario)
+
     def reset(self, scenario: Scenario, seed=None) -> None:
         super().reset(scenario, seed)
-        self.model: PlantParams = controller_model(scenario)
+        self.model: PlantParams = self._model_of(scenario)
+        self.params = self.model
         self._b0_slot = zones.cooling_input_form(self.model.building, float(self.model.slot_s))[1]
         self.problem = self._build(scenario)
         self.plan: dict | None = None
@@ -557,6 +562,10 @@ class _MpcBase(Controller):
             self.d_hat = np.clip(self.d_hat + self.observer_gain * innov, -3.0, 3.0)
         return self.d_hat
 
+    def _gains(self, fc: Forecast) -> np.ndarray:
+        """The heat gains over the horizon by the controller's own model (``twin.forecast.model_gains_kw``). [kW]"""
+        return model_gains_kw(fc, self.model.building, self.scenario.loads)
+
     def _data(self, obs: Observation, fc: Forecast, horizon: int) -> dict:
         H = horizon
         lower, upper = fc.comfort_lower_c[:H], fc.comfort_upper_c[:H]
@@ -565,7 +574,7 @@ class _MpcBase(Controller):
         p = self.params
         return {
             "t0": np.asarray(obs.zone_temperature_c, float), "e0": obs.soc * p.battery.capacity_kwh,
-            "p0": obs.dg_power_kw, "d": self._disturbance(obs), "tout": fc.outdoor_c[:H], "gains": fc.gains_kw[:H],
+            "p0": obs.dg_power_kw, "d": self._disturbance(obs), "tout": fc.outdoor_c[:H], "gains": self._gains(fc)[:H],
             "pv": fc.pv_kw[:H], "non_hvac": fc.non_hvac_kw[:H], "price": fc.price_rs_per_kwh[:H],
             "sell": fc.sell_price_rs_per_kwh[:H], "grid": fc.grid_available[:H],
             # the band of slot k and of slot k+1 both hold at their shared boundary
@@ -856,6 +865,14 @@ class Oracle(IntegratedMpc):
     def prepare(self, dates) -> None:
         """The dates of the coming run (the loop calls this before ``reset``)."""
         self.run_dates = list(dates)
+
+    def _model_of(self, scenario: Scenario) -> PlantParams:
+        """The plant's truth, whatever model the scenario tells controllers: the oracle is the yardstick."""
+        return scenario.params
+
+    def _gains(self, fc: Forecast) -> np.ndarray:
+        """The realised gains of the true building (:func:`_with_realised_gains`)."""
+        return np.asarray(fc.gains_kw, float)
 
     def reset(self, scenario, seed=None) -> None:
         from twin.forecast import Forecaster

@@ -23,18 +23,23 @@ get the price error when ``forecast.price_error`` is true. Outages are in the fo
 from __future__ import annotations
 
 import datetime as dt
+import logging
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.signal
 
+from .occupancy import LoadParams, zone_loads_kw
 from .scenario import FORECAST_ERROR_LEVELS, Scenario
+from .zones import BuildingParams, solar_gains_kw, wall_irradiance_w_m2
 
 if TYPE_CHECKING:  # the world pulls in pvlib; a forecast's consumers need not
     from .world import World
 
-__all__ = ["Forecast", "Forecaster", "ERROR_LEVELS"]
+__all__ = ["Forecast", "Forecaster", "ERROR_LEVELS", "model_gains_kw"]
+
+log = logging.getLogger(__name__)
 
 #: level -> (temperature sigma [K], phi), (irradiance sigma [-], phi), (price sigma [-], phi)
 ERROR_LEVELS = {
@@ -67,10 +72,14 @@ class Forecast:
     occupied: np.ndarray                 # (H,) bool
     comfort_lower_c: np.ndarray          # (H,) [C]
     comfort_upper_c: np.ndarray          # (H,) [C]
+    facade_irradiance_w_m2: np.ndarray | None = None  # (H, 4) on vertical planes facing N, E, S, W [W/m2]
+    occupancy: np.ndarray | None = None  # (H,) the schedule's occupied share [-]
 
     @property
     def gains_kw(self) -> np.ndarray:
-        """Solar plus internal gains per zone. [kW], (H, n)"""
+        """Solar plus internal gains per zone of the building the forecaster knows (the plant's, in the twin).
+        [kW], (H, n). A model-based consumer computes its own from the weather and the schedule:
+        :func:`model_gains_kw`."""
         return self.solar_gains_kw + self.internal_gains_kw
 
     def as_dict(self) -> dict:
@@ -126,4 +135,33 @@ class Forecaster:
             occupied=truth["occupied"].copy(),
             comfort_lower_c=truth["comfort_lower_c"].copy(),
             comfort_upper_c=truth["comfort_upper_c"].copy(),
+            facade_irradiance_w_m2=truth["facade_irradiance_w_m2"] * solar_factor[:, None],
+            occupancy=truth["occupancy"].copy(),
         )
+
+
+_warned_no_weather = [False]
+
+
+def model_gains_kw(fc: Forecast, building: BuildingParams, loads: LoadParams) -> np.ndarray:
+    """The heat gains per zone over the forecast's horizon by a model's own building: its solar gains from
+    the forecast irradiance on the facades and the roof (its windows, walls, roof and solar aperture
+    scale), its internal gains from the schedule's occupied share (its floor areas, the site's load
+    densities, its internal gains scale). [kW], (H, n)
+
+    The one place where a model-based consumer (the MPC family, the Kalman filter) turns a forecast into
+    gains, so that a controller with a wrong or calibrated model never sees gains of the true building.
+    For the plant's own building it equals the forecast's ``gains_kw`` (both are linear in the slot means
+    of irradiance and occupancy; tested). A forecast without facade irradiance or occupancy (a
+    publisher that does not send them) leaves the forecast's own gains, with a warning once.
+    """
+    if fc.facade_irradiance_w_m2 is None or fc.occupancy is None:
+        if not _warned_no_weather[0]:
+            log.warning("forecast carries no facade irradiance or occupancy: the model uses the forecast's gains")
+            _warned_no_weather[0] = True
+        return np.asarray(fc.gains_kw, float)
+    solar = solar_gains_kw(wall_irradiance_w_m2(fc.facade_irradiance_w_m2, building), fc.ghi_w_m2, building)
+    internal, _ = zone_loads_kw(np.asarray(fc.occupancy, float)[:, None], building.floor_area_m2, loads)
+    if building.internal_gains_scale is not None:
+        internal = internal * np.asarray(building.internal_gains_scale, float)
+    return solar + internal

@@ -18,7 +18,7 @@ import numpy as np
 
 from ._checks import ParameterError
 
-__all__ = ["LoadParams", "occupancy_fraction", "internal_loads", "parse_clock"]
+__all__ = ["LoadParams", "occupancy_fraction", "internal_loads", "zone_loads_kw", "parse_clock"]
 
 
 def parse_clock(text: str, where: str) -> float:
@@ -135,12 +135,34 @@ def internal_loads(date: dt.date, hours: np.ndarray, floor_area_m2: np.ndarray, 
         rng = np.random.default_rng([loads.seed, date.toordinal()])
         factor = np.clip(1.0 + loads.daily_variation * rng.standard_normal(area.shape), 0.3, 1.7)
     occ_z = np.clip(occ[:, None] * factor[None, :], 0.0, 1.5)
+    gains_kw, electric_kw = zone_loads_kw(occ_z, area, loads)
+    non_hvac_kw = electric_kw.sum(axis=1) + base_load_kw
+    return gains_kw, occ, non_hvac_kw
+
+
+def zone_loads_kw(occupancy, floor_area_m2, loads: LoadParams):
+    """Heat gains and electrical load of each zone's lights, equipment and people for an occupied share.
+
+    Parameters
+    ----------
+    occupancy : array (..., n) or (..., 1)
+        Occupied share of each zone (a share of the whole building, (..., 1), broadcasts over the zones). [-]
+    floor_area_m2 : array (n,)
+        Zone floor areas. [m2]
+
+    Returns
+    -------
+    gains_kw, electric_kw : arrays (..., n)
+        Sensible heat to each zone (lights, equipment, people) and the electrical part of it. [kW]
+        Affine in the share up to full occupancy, so the mean over an interval of a share <= 1 is the
+        value at the interval's mean share (what a model computes from a forecast's occupancy).
+    """
+    occ_z = np.asarray(occupancy, float)
+    area = np.asarray(floor_area_m2, float)
     light = loads.lighting_w_m2 * (loads.unoccupied_lighting_fraction
                                    + (1 - loads.unoccupied_lighting_fraction) * np.minimum(occ_z, 1.0))
     equip = loads.equipment_w_m2 * (loads.unoccupied_equipment_fraction
                                     + (1 - loads.unoccupied_equipment_fraction) * occ_z)
     people = loads.people_per_m2 * loads.sensible_w_per_person * occ_z
     electric_kw = (light + equip) * area / 1000.0
-    gains_kw = electric_kw + people * area / 1000.0
-    non_hvac_kw = electric_kw.sum(axis=1) + base_load_kw
-    return gains_kw, occ, non_hvac_kw
+    return electric_kw + people * area / 1000.0, electric_kw

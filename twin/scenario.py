@@ -46,6 +46,7 @@ __all__ = [
     "Scenario",
     "ScenarioError",
     "ComfortParams",
+    "ModelScales",
     "Outage",
     "PriceSpec",
     "WeatherSpec",
@@ -53,11 +54,14 @@ __all__ = [
     "SensorSpec",
     "InitialState",
     "load_scenario",
+    "load_model_table",
+    "model_params",
     "list_scenarios",
     "scenario_from_dict",
     "check_tables",
     "self_contained_tables",
     "building_table",
+    "model_tables",
     "schema",
     "BUILDING_FILES",
     "FORECAST_ERROR_LEVELS",
@@ -184,6 +188,48 @@ class SensorSpec:
 
 
 @dataclass(frozen=True)
+class ModelScales:
+    """Multipliers that make the model the controllers are told (``[model]``) differ from its base (the
+    plant's parameters, or a model file's): the mismatch of a study, or of a building nobody measured.
+
+    Per-zone multipliers take one number (every zone) or a list of one per zone. They multiply what the
+    base already has (a model file's calibrated scales included).
+    """
+
+    capacitance_scale: float | tuple[float, ...] = 1.0
+    """Zone capacitances. [-]"""
+    envelope_ua_scale: float | tuple[float, ...] = 1.0
+    """Conductances to outdoors (walls, windows, roof, infiltration). [-]"""
+    interior_ua_scale: float = 1.0
+    """Interior wall conductances. [-]"""
+    solar_aperture_scale: float | tuple[float, ...] = 1.0
+    """Solar gains (glazing and sol-air aperture). [-]"""
+    internal_gains_scale: float | tuple[float, ...] = 1.0
+    """Scheduled internal gains reaching the zones. [-]"""
+    chiller_cop_scale: float = 1.0
+    """Chiller COP. [-]"""
+    fan_coefficient_scale: float = 1.0
+    """Fan coefficient k_f. [-]"""
+    pv_scale: float = 1.0
+    """PV output (the array's area). [-]"""
+    battery_capacity_scale: float = 1.0
+    """Battery capacity. [-]"""
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            vals = v if isinstance(v, tuple) else (v,)
+            if not vals or not all(math.isfinite(x) and 0 < x <= 100 for x in vals):
+                raise ParameterError(f"model.{f.name} must be > 0 and <= 100 (a number or one per zone), "
+                                     f"got {list(vals) if isinstance(v, tuple) else v!r}")
+
+    @property
+    def is_identity(self) -> bool:
+        return all(all(x == 1.0 for x in (v if isinstance(v, tuple) else (v,)))
+                   for v in (getattr(self, f.name) for f in dataclasses.fields(self)))
+
+
+@dataclass(frozen=True)
 class InitialState:
     zone_temperature_c: tuple[float, ...]
     """Zone temperatures at the start of a run or episode. [C]"""
@@ -211,6 +257,12 @@ class Scenario:
     test_days: tuple[dt.date, ...]
     source: str = ""
     raw: dict = field(default_factory=dict, repr=False, compare=False)
+    model_params: PlantParams | None = None
+    """The model the controllers and the estimator are told (``[model]``); None: the plant's own."""
+    model_source: str = "plant"
+    """Where the model comes from: "plant", "[model]" (multipliers or tables), or "file:<path>"."""
+    model_table: dict = field(default_factory=dict, repr=False, compare=False)
+    """The ``[model]`` table, its file read in (what a config message carries)."""
 
     @property
     def n_zones(self) -> int:
@@ -227,6 +279,16 @@ class Scenario:
     def with_overrides(self, **sections: dict) -> Scenario:
         """A copy with some TOML tables overridden, e.g. ``with_overrides(forecast={"error": "none"})``."""
         raw = _deep_merge(self.raw, _plain(sections))
+        return scenario_from_dict(raw, name=self.name, source=self.source)
+
+    def with_model(self, model: str | Path | dict | None) -> Scenario:
+        """A copy whose controllers are told ``model``: a model file (``cotwin calibrate`` writes one), a
+        ``[model]`` table, or None for the plant's own parameters. It replaces any ``[model]`` the scenario
+        has."""
+        raw = dict(self.raw)
+        raw.pop("model", None)
+        if model is not None:
+            raw["model"] = {"file": str(model)} if isinstance(model, (str, Path)) else _plain(model)
         return scenario_from_dict(raw, name=self.name, source=self.source)
 
 
@@ -358,6 +420,39 @@ class PlantTable(msgspec.Struct, forbid_unknown_fields=True):
     base_load_kw: Number = UNSET
 
 
+class CalibrationParameter(msgspec.Struct, forbid_unknown_fields=True):
+    """One identified parameter of a model file's ``[calibration]`` (informational: controllers read the
+    component tables)."""
+
+    name: Text
+    value: Number
+    prior: Number
+    lower: Number
+    upper: Number
+    unit: Text = ""
+    zone: Text = ""
+    std_error: Number = UNSET
+    truth: Number = UNSET
+    identifiable: bool = True
+
+
+class CalibrationTable(msgspec.Struct, forbid_unknown_fields=True):
+    """What ``cotwin calibrate`` found and how well the model predicts held-out data."""
+
+    source: Annotated[str, Meta(max_length=4096)] = ""
+    created: Text = ""
+    method: Text = ""
+    training_days: Annotated[list[dt.date], Meta(max_length=36_600)] = []
+    validation_days: Annotated[list[dt.date], Meta(max_length=36_600)] = []
+    parameters: Annotated[list[CalibrationParameter], Meta(max_length=4096)] = []
+    one_slot_rmse_c: Numbers = []
+    day_rmse_c: Numbers = []
+    residual_reference_c: Number = UNSET
+    """RMS of the one-slot residual on the validation days, all zones: the drift score's unit. [C]"""
+    warnings: Annotated[list[Annotated[str, Meta(max_length=4096)]], Meta(max_length=256)] = []
+    solve_s: Number = UNSET
+
+
 class InitialTable(msgspec.Struct, forbid_unknown_fields=True):
     zone_temperature_c: NumberOrNumbers = UNSET
     soc: Number = UNSET
@@ -412,6 +507,8 @@ class _Schema:
     """A building file of twin/data (the ``[building]`` table without ``file``)."""
     labels: dict
     """struct class -> "[table]" for messages."""
+    tables: dict = field(default_factory=dict)
+    """table name -> its struct class."""
 
 
 @functools.cache
@@ -450,6 +547,10 @@ def schema() -> _Schema:
             max_length=_MAX_ZONES)], "stuck_from_slot": Annotated[int, Meta(ge=0, le=10**7)]}),
         "initial": InitialTable,
     }
+    per_zone = {"capacitance_scale", "envelope_ua_scale", "solar_aperture_scale", "internal_gains_scale"}
+    tables["model"] = _table("model", ModelScales, {k: NumberOrNumbers for k in per_zone}, {
+        "file": Text, "description": Annotated[str, Meta(max_length=4096)], "building": tables["building"],
+        "hvac": tables["hvac"], "pv": tables["pv"], "battery": tables["battery"], "calibration": CalibrationTable})
     fields_ = [("name", Text, UNSET), ("description", Annotated[str, Meta(max_length=4096)], UNSET)]
     fields_ += [(k, t, UNSET) for k, t in tables.items()]
     fields_.append(("days", DaysTable, UNSET))
@@ -460,8 +561,10 @@ def schema() -> _Schema:
     building_file = msgspec.defstruct("BuildingFile", bfields, forbid_unknown_fields=True, module=__name__)
     labels = {t: f"[{k}]" for k, t in tables.items()}
     labels.update({DaysTable: "[days]", OutageTable: "[[grid.outages]]", DayRange: "a day range",
-                   building_file: "the building file"})
-    return _Schema(root, building_file, labels)
+                   building_file: "the building file", CalibrationTable: "[calibration]",
+                   CalibrationParameter: "a calibrated parameter"})
+    labels[tables["model"]] = "[model]"
+    return _Schema(root, building_file, labels, tables)
 
 
 def _convert(data: Any, typ: type, scenario: str, where: str = ""):
@@ -559,6 +662,104 @@ def _hvac(table, building: BuildingParams, scenario: str) -> HvacParams:
     return _build(HvacParams, given, scenario, "[hvac]")
 
 
+_SCALE_FIELDS = tuple(f.name for f in dataclasses.fields(ModelScales))
+_MODEL_COMPONENTS = ("building", "hvac", "pv", "battery")
+
+
+def load_model_table(path: str | Path, *, scenario: str = "model") -> dict:
+    """A model file (``cotwin calibrate`` writes them): its tables, checked against the ``[model]`` schema
+    (strict types, unknown fields rejected; a model file names no other file)."""
+    text = str(path)
+    if not Path(text).is_file():
+        raise ScenarioError(f"scenario {scenario!r}: model file {text!r} does not exist")
+    try:
+        data = tomllib.loads(Path(text).read_text())
+    except (tomllib.TOMLDecodeError, ValueError) as e:
+        raise ScenarioError(f"scenario {scenario!r}: model file {text!r} is not valid TOML: {str(e)[:200]}") from None
+    typed = _convert(data, schema().tables["model"], scenario, f"model file {text!r}: ")
+    if typed.file is not UNSET:
+        raise ScenarioError(f"scenario {scenario!r}: model file {text!r}: file must not be given in a model file, "
+                            f"got {typed.file!r}")
+    return data
+
+
+def model_params(table: dict, plant_tables: dict, *, name: str = "custom", building_files: str = "any"):
+    """The model a ``[model]`` table tells the controllers: ``(building, hvac, pv, battery, source, table)``
+    with ``source`` "[model]" or "file:<path>" and ``table`` the table with its file read in.
+
+    The table's component tables (``building``, ``hvac``, ``pv``, ``battery``, from its ``file`` first, then
+    its own) are merged key by key over the plant's (``plant_tables``, the scenario's raw tables); a
+    ``building`` that names its zones is a building of its own and replaces the plant's. Its multipliers
+    (:class:`ModelScales`) then multiply the result.
+    """
+    tab = dict(table)
+    source = "[model]"
+    file = tab.pop("file", None)
+    if file is not None:
+        if building_files == "none":
+            raise ScenarioError(f"scenario {name!r}: model.file must not be given here (a scenario received over "
+                                f"the wire carries its model in full, never a file to open), got {file!r}")
+        if not isinstance(file, str):
+            raise ScenarioError(f"scenario {name!r}: model.file must be a path to a model file, got {file!r}")
+        tab = _deep_merge(load_model_table(file, scenario=name), tab)
+        source = f"file:{file}"
+    typed = _convert(tab, schema().tables["model"], name, "model.")
+    comp = {}
+    for k in _MODEL_COMPONENTS:
+        base = dict(plant_tables.get(k) or {})
+        own = tab.get(k)
+        if own is not None:
+            base = dict(own) if k == "building" and "zone_names" in own else _deep_merge(base, own)
+        comp[k] = _convert(base, schema().tables[k], name, f"model.{k}: " if own is not None else "")
+    building = _building(comp["building"], name, building_files)
+    hvac = _hvac(comp["hvac"], building, name)
+    pv = _build(PvParams, _given(comp["pv"]), name, "[model.pv]")
+    battery = _build(BatteryParams, _given(comp["battery"]), name, "[model.battery]")
+    scales = _build(ModelScales, {k: v for k, v in _given(typed).items() if k in _SCALE_FIELDS}, name, "[model]")
+    n = building.n_zones
+
+    def per_zone(current, factor, field_name):
+        f = factor if isinstance(factor, tuple) else (float(factor),) * n
+        if len(f) != n:
+            raise ScenarioError(f"scenario {name!r}: model.{field_name} must be a number or a list of {n} values, "
+                                f"got {list(f)!r}")
+        c = (1.0,) * n if current is None else current
+        out = tuple(float(a) * float(b) for a, b in zip(c, f, strict=True))
+        return None if current is None and all(x == 1.0 for x in out) else out
+
+    building = _build(BuildingParams, {**{f.name: getattr(building, f.name) for f in dataclasses.fields(building)},
+                                       "capacitance_scale": per_zone(building.capacitance_scale,
+                                                                     scales.capacitance_scale, "capacitance_scale"),
+                                       "ua_exterior_scale": per_zone(building.ua_exterior_scale,
+                                                                     scales.envelope_ua_scale, "envelope_ua_scale"),
+                                       "ua_interior_scale": building.ua_interior_scale * scales.interior_ua_scale,
+                                       "solar_aperture_scale": per_zone(building.solar_aperture_scale,
+                                                                        scales.solar_aperture_scale,
+                                                                        "solar_aperture_scale"),
+                                       "internal_gains_scale": per_zone(building.internal_gains_scale,
+                                                                        scales.internal_gains_scale,
+                                                                        "internal_gains_scale")},
+                      name, "[model.building]")
+    hvac = dataclasses.replace(hvac, chiller_cop=hvac.chiller_cop * scales.chiller_cop_scale,
+                               fan_coefficient_kw_s2_kg2=hvac.fan_coefficient_kw_s2_kg2 * scales.fan_coefficient_scale)
+    pv = dataclasses.replace(pv, area_m2=pv.area_m2 * scales.pv_scale)
+    battery = _build(BatteryParams, {**{f.name: getattr(battery, f.name) for f in dataclasses.fields(battery)},
+                                     "capacity_kwh": battery.capacity_kwh * scales.battery_capacity_scale},
+                     name, "[model.battery]")
+    return building, hvac, pv, battery, source, tab
+
+
+def model_tables(params: PlantParams) -> dict:
+    """The component tables of a model in full (``building``, ``hvac``, ``pv``, ``battery``, every field): what a
+    model file and a config message carry, enough to rebuild the same model with no file and no multiplier."""
+    from .params import dataclass_to_dict
+
+    out = {"building": building_table(params.building)}
+    for k in ("hvac", "pv", "battery"):
+        out[k] = {f: _plain(v) for f, v in dataclass_to_dict(getattr(params, k)).items() if v is not None}
+    return out
+
+
 def check_tables(data: dict, *, name: str = "custom", building_files: str = "any", where: str = ""):
     """The scenario tables ``data`` (``extends`` resolved) checked against the schema (types, bounds, unknown
     fields); returns the typed tables. ``where`` prefixes the field paths in errors (e.g. "tables.")."""
@@ -652,9 +853,18 @@ def scenario_from_dict(data: dict, *, name: str = "custom", source: str = "", bu
     if overlap:
         raise ScenarioError(f"scenario {name!r}: days.train and days.test must be disjoint, both hold "
                             f"{[d.isoformat() for d in overlap[:5]]}")
+    model, model_source, model_table = None, "plant", {}
+    if t.model is not UNSET:
+        b, h, p_, bt, model_source, model_table = model_params(data["model"], data, name=name,
+                                                             building_files=building_files)
+        if b.n_zones != building.n_zones:
+            raise ScenarioError(f"scenario {name!r}: model.building must have the plant's {building.n_zones} zones, "
+                                f"got {b.n_zones}")
+        model = dataclasses.replace(params, building=b, hvac=h, pv=p_, battery=bt)
     return Scenario(name=name, description=description, params=params, site=site, loads=loads, comfort=comfort,
                     price=price, weather=weather, forecast=forecast, sensors=sensors, initial=initial,
-                    outages=tuple(outages), train_days=train, test_days=test, source=source, raw=raw)
+                    outages=tuple(outages), train_days=train, test_days=test, source=source, raw=raw,
+                    model_params=model, model_source=model_source, model_table=model_table)
 
 
 def building_table(b: BuildingParams) -> dict:
@@ -690,4 +900,6 @@ def self_contained_tables(sc: Scenario) -> dict:
 
     out = plain(sc.raw)
     out["building"] = building_table(sc.params.building)
+    if sc.model_params is not None:  # the model resolved: its tables in full, no file, no multiplier
+        out["model"] = plain(model_tables(sc.model_params))
     return out

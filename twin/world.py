@@ -18,7 +18,7 @@ from .prices import price_profile_rs_per_kwh
 from .pv import plane_of_array_irradiance_w_m2, pv_power_kw
 from .scenario import Scenario
 from .weather import kolkata_weather, paper_day_weather
-from .zones import solar_gains_kw
+from .zones import FACADE_AZIMUTHS_DEG, solar_gains_kw
 
 __all__ = ["DayExogenous", "World", "facade_irradiance_w_m2"]
 
@@ -30,6 +30,7 @@ class DayExogenous:
     date: dt.date
     outdoor_c: np.ndarray              # (N,) [C]
     ghi_w_m2: np.ndarray               # (N,) [W/m2]
+    facade_irradiance_w_m2: np.ndarray  # (N, 4) on vertical planes facing N, E, S, W [W/m2]
     solar_gains_kw: np.ndarray         # (N, n) [kW]
     internal_gains_kw: np.ndarray      # (N, n) realised [kW]
     internal_gains_nominal_kw: np.ndarray  # (N, n) the schedule a controller may know [kW]
@@ -49,9 +50,11 @@ class DayExogenous:
         return self.solar_gains_kw + self.internal_gains_kw
 
 
-def facade_irradiance_w_m2(weather, building) -> np.ndarray:
-    """Irradiance on the plane of each exterior wall (vertical, facing its azimuth). [W/m2], (N, walls)"""
-    per_azimuth: dict[float, np.ndarray] = {}
+def facade_irradiance_w_m2(weather, building, per_azimuth: dict | None = None) -> np.ndarray:
+    """Irradiance on the plane of each exterior wall (vertical, facing its azimuth). [W/m2], (N, walls)
+
+    ``per_azimuth`` (azimuth -> (N,) irradiance) holds planes already computed and receives the new ones."""
+    per_azimuth = {} if per_azimuth is None else per_azimuth
     cols = []
     for _zone, _area, azimuth in building.exterior_walls:
         if azimuth not in per_azimuth:
@@ -108,7 +111,9 @@ class World:
         hours = (np.arange(n_sub) + 0.5) * p.substep_s / 3600.0
         outdoor = np.asarray(weather.outdoor_temperature_c, float)
         ghi = np.asarray(weather.ghi_w_m2, float)
-        sol = solar_gains_kw(facade_irradiance_w_m2(weather, bld), weather.ghi_w_m2, bld)
+        planes = {az: plane_of_array_irradiance_w_m2(weather, 90.0, az) for az in FACADE_AZIMUTHS_DEG}
+        facades = np.stack([planes[az] for az in FACADE_AZIMUTHS_DEG], axis=1)
+        sol = solar_gains_kw(facade_irradiance_w_m2(weather, bld, planes), weather.ghi_w_m2, bld)
         poa = plane_of_array_irradiance_w_m2(weather, p.pv.tilt_deg, p.pv.azimuth_deg)
         derate = p.pv.temperature_coefficient_per_k != 0
         if p.pv.area_m2 > 0 and p.pv.panel_yield > 0 and p.pv.performance_ratio > 0:
@@ -121,6 +126,8 @@ class World:
         gains, occ, nh = internal_loads(date, hours, bld.floor_area_m2, sc.loads, p.base_load_kw, realised=True)
         gains_nom, _, nh_nom = internal_loads(date, hours, bld.floor_area_m2, sc.loads, p.base_load_kw,
                                               realised=False)
+        if bld.internal_gains_scale is not None:
+            gains, gains_nom = gains * bld.internal_gains_scale, gains_nom * bld.internal_gains_scale
         flat = sc.price.flat_rs_per_kwh if sc.price.source == "flat" else None
         price = price_profile_rs_per_kwh(sc.price.source, [date], slot_s=p.slot_s, seed=sc.price.seed,
                                          flat_rs_per_kwh=flat)[0]
@@ -135,7 +142,7 @@ class World:
         lo = np.where(occupied, sc.comfort.occupied_c[0], sc.comfort.unoccupied_c[0])
         hi = np.where(occupied, sc.comfort.occupied_c[1], sc.comfort.unoccupied_c[1])
         return DayExogenous(
-            date=date, outdoor_c=outdoor, ghi_w_m2=ghi, solar_gains_kw=sol, internal_gains_kw=gains,
+            date=date, outdoor_c=outdoor, ghi_w_m2=ghi, facade_irradiance_w_m2=facades, solar_gains_kw=sol, internal_gains_kw=gains,
             internal_gains_nominal_kw=gains_nom, non_hvac_kw=nh, non_hvac_nominal_kw=nh_nom,
             pv_available_kw=pv, occupancy=occ, price_rs_per_kwh=price,
             sell_price_rs_per_kwh=price * p.grid.sell_price_ratio, grid_available=grid_ok,
@@ -164,8 +171,8 @@ class World:
     def horizon(self, date: dt.date, slot: int, horizon: int) -> dict[str, np.ndarray]:
         """The true slot-mean series over ``horizon`` slots from (``date``, ``slot``), across midnight.
 
-        Keys: outdoor_c, ghi_w_m2, pv_kw, solar_gains_kw (H, n), internal_gains_kw (H, n) realised,
-        internal_gains_nominal_kw, non_hvac_kw, non_hvac_nominal_kw, price_rs_per_kwh,
+        Keys: outdoor_c, ghi_w_m2, facade_irradiance_w_m2 (H, 4: N, E, S, W), occupancy (nominal share), pv_kw,
+        solar_gains_kw (H, n), internal_gains_kw (H, n) realised, internal_gains_nominal_kw, non_hvac_kw, non_hvac_nominal_kw, price_rs_per_kwh,
         sell_price_rs_per_kwh, grid_available, occupied, comfort_lower_c, comfort_upper_c.
         """
         spd, s = self.slots_per_day, self.substeps
@@ -181,6 +188,8 @@ class World:
 
             for key, val in (
                 ("outdoor_c", sub_mean(day.outdoor_c)), ("ghi_w_m2", sub_mean(day.ghi_w_m2)),
+                ("facade_irradiance_w_m2", sub_mean(day.facade_irradiance_w_m2)),
+                ("occupancy", sub_mean(day.occupancy)),
                 ("pv_kw", sub_mean(day.pv_available_kw)), ("solar_gains_kw", sub_mean(day.solar_gains_kw)),
                 ("internal_gains_kw", sub_mean(day.internal_gains_kw)),
                 ("internal_gains_nominal_kw", sub_mean(day.internal_gains_nominal_kw)),

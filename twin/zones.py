@@ -44,7 +44,13 @@ __all__ = [
     "zone_step",
     "cooling_input_form",
     "solar_gains_kw",
+    "FACADE_AZIMUTHS_DEG",
+    "wall_irradiance_w_m2",
 ]
+
+#: Orientations of the vertical planes whose irradiance a forecast carries (N, E, S, W): what a site's
+#: weather forecast gives a model to compute its own solar gains from. [deg from north]
+FACADE_AZIMUTHS_DEG = (0.0, 90.0, 180.0, 270.0)
 
 #: ISO 13790:2008 table 12, internal heat capacity C_m per floor area, by thermal-mass class [kJ/(m2 K)].
 THERMAL_MASS_CLASSES_KJ_M2K = {
@@ -106,6 +112,19 @@ class BuildingParams:
     """Optional per-zone override of the total zone capacitance (replaces air + mass). [kJ/K]"""
     name: str = "building"
     """Label. [-]"""
+    # ---- multipliers on the derived network: what a model differs by (``[model]``, ``cotwin calibrate``) ----
+    capacitance_scale: tuple[float, ...] | None = None
+    """Per-zone multiplier on the zone capacitance (None: 1). [-]"""
+    ua_exterior_scale: tuple[float, ...] | None = None
+    """Per-zone multiplier on the conductance to outdoors (walls, windows, roof, infiltration; None: 1). [-]"""
+    ua_interior_scale: float = 1.0
+    """Multiplier on every interior wall's conductance. [-]"""
+    solar_aperture_scale: tuple[float, ...] | None = None
+    """Per-zone multiplier on the solar gains (the zone's effective solar aperture; None: 1). [-]"""
+    internal_gains_scale: tuple[float, ...] | None = None
+    """Per-zone multiplier on the scheduled internal gains that reach the zone's node (None: 1). A model's
+    parameter: in a plant it would part the zones' heat from the electrical load that makes it, so the
+    building family varies the load densities instead. [-]"""
 
     def __post_init__(self) -> None:
         n = len(self.zone_names)
@@ -131,6 +150,17 @@ class BuildingParams:
             check(len(self.extra_capacitance_kj_k) == n, "building", "extra_capacitance_kj_k",
                    f"a list of {n} values", self.extra_capacitance_kj_k)
             positive(self, "extra_capacitance_kj_k")
+        for name in ("capacitance_scale", "ua_exterior_scale", "solar_aperture_scale", "internal_gains_scale"):
+            v = getattr(self, name)
+            if v is not None:
+                check(len(v) == n, "building", name, f"a list of {n} values", v)
+        positive(self, "ua_interior_scale", strict=False)
+        for name in ("capacitance_scale", "ua_exterior_scale"):
+            if getattr(self, name) is not None:
+                positive(self, name)
+        for name in ("solar_aperture_scale", "internal_gains_scale"):
+            if getattr(self, name) is not None:
+                positive(self, name, strict=False)
 
     # ---- derived quantities (one place; every consumer calls these) ----
     @property
@@ -146,9 +176,11 @@ class BuildingParams:
     def capacitance_kj_k(self) -> np.ndarray:
         """Effective zone capacitance: air plus the thermal-mass class times floor area. [kJ/K]"""
         if self.extra_capacitance_kj_k is not None:
-            return np.asarray(self.extra_capacitance_kj_k, float)
-        air = self.air_density_kg_m3 * np.asarray(self.zone_volume_m3, float) * self.air_cp_kj_kg_k
-        return air + THERMAL_MASS_CLASSES_KJ_M2K[self.thermal_mass_class] * self.floor_area_m2
+            c = np.asarray(self.extra_capacitance_kj_k, float)
+        else:
+            air = self.air_density_kg_m3 * np.asarray(self.zone_volume_m3, float) * self.air_cp_kj_kg_k
+            c = air + THERMAL_MASS_CLASSES_KJ_M2K[self.thermal_mass_class] * self.floor_area_m2
+        return c * _scale(self.capacitance_scale, self.n_zones)
 
     @cached_property
     def window_area_m2(self) -> np.ndarray:
@@ -175,7 +207,7 @@ class BuildingParams:
         ua_w = ua
         infiltration_w = (self.infiltration_ach / 3600.0 * np.asarray(self.zone_volume_m3, float)
                           * self.air_density_kg_m3 * self.air_cp_kj_kg_k * 1000.0)
-        return (ua_w + infiltration_w) / 1000.0
+        return (ua_w + infiltration_w) / 1000.0 * _scale(self.ua_exterior_scale, n)
 
     @cached_property
     def ua_interior_kw_k(self) -> np.ndarray:
@@ -185,7 +217,7 @@ class BuildingParams:
         for i, j, area in self.interior_walls:
             m[int(i), int(j)] += area * self.u_interior_w_m2k / 1000.0
             m[int(j), int(i)] += area * self.u_interior_w_m2k / 1000.0
-        return m
+        return m * self.ua_interior_scale
 
     @cached_property
     def conductance_kw_k(self) -> np.ndarray:
@@ -358,7 +390,7 @@ def solar_gains_kw(wall_irradiance_w_m2, horizontal_irradiance_w_m2, building: B
 
     Returns
     -------
-    array (N, n). [kW]
+    array (N, n), times the building's ``solar_aperture_scale``. [kW]
     """
     gross = np.array([w[1] for w in building.exterior_walls], float)
     window = building.window_area_m2
@@ -371,7 +403,36 @@ def solar_gains_kw(wall_irradiance_w_m2, horizontal_irradiance_w_m2, building: B
     roof = (building.floor_area_m2 * building.roof_solar_absorptance * building.roof_u_w_m2k
             / building.h_outside_w_m2k)
     gains += roof[None, :] * np.asarray(horizontal_irradiance_w_m2, float)[:, None]
-    return gains / 1000.0
+    return gains / 1000.0 * _scale(building.solar_aperture_scale, building.n_zones)
+
+
+def wall_irradiance_w_m2(facade_irradiance_w_m2, building: BuildingParams) -> np.ndarray:
+    """Irradiance on each of ``building``'s exterior walls from the irradiance on the vertical planes of
+    :data:`FACADE_AZIMUTHS_DEG`. [W/m2]
+
+    Parameters
+    ----------
+    facade_irradiance_w_m2 : array (N, 4)
+        Irradiance on vertical planes facing N, E, S, W. [W/m2]
+
+    Returns
+    -------
+    array (N, walls), in the order of ``building.exterior_walls``. Raises ValueError for a wall facing
+    another direction (its irradiance is not in a forecast).
+    """
+    cols = []
+    for k, az in enumerate(building.wall_azimuth_deg):
+        hit = [i for i, a in enumerate(FACADE_AZIMUTHS_DEG) if abs((az - a + 180.0) % 360.0 - 180.0) < 1e-6]
+        if not hit:
+            raise ValueError(f"building.exterior_walls[{k}] faces {az:g} deg; a forecast carries the irradiance "
+                             f"of facades facing {list(FACADE_AZIMUTHS_DEG)} deg only")
+        cols.append(hit[0])
+    return np.asarray(facade_irradiance_w_m2, float)[:, cols]
+
+
+def _scale(v, n: int) -> np.ndarray:
+    """A per-zone multiplier field as an array (None: ones)."""
+    return np.ones(n) if v is None else np.asarray(v, float)
 
 
 def _diag(v: np.ndarray) -> np.ndarray:
