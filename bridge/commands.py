@@ -80,7 +80,8 @@ def cmd_run(args) -> int:
     opts = RunOptions(scenario=args.scenario, controller=args.controller, options=_controller_options(args),
                       days=args.days, seed=args.seed, record=args.record, no_record=args.no_record,
                       estimator=args.estimator, buildings=args.buildings, site=args.site, listen=args.listen,
-                      connect=args.connect, mode=args.mode, codec=args.codec, clock=args.clock, speed=args.speed,
+                      connect=args.connect, mode=args.mode or "peer", zenoh_file=args.zenoh_file, secure=args.secure,
+                      router=args.router, codec=args.codec, clock=args.clock, speed=args.speed,
                       timeout_s=args.timeout, sensor_noise=not args.no_sensor_noise,
                       forecast_error=args.forecast_error, log_dir=args.log_dir, progress=not args.json,
                       serve=args.serve)
@@ -119,8 +120,8 @@ def cmd_replay(args) -> int:
     opts = ReplayOptions(path=args.file, speed=args.speed, timeout_s=args.timeout, record=args.record,
                          no_record=args.no_record, controller=args.controller, options=_controller_options(args),
                          seed=args.seed, estimator=args.estimator, launch=not args.external, site=args.site,
-                         listen=args.listen, connect=args.connect, mode=args.mode, log_dir=args.log_dir,
-                         scenario=args.scenario)
+                         listen=args.listen, connect=args.connect, mode=args.mode or "peer", log_dir=args.log_dir,
+                         scenario=args.scenario, zenoh_file=args.zenoh_file, secure=args.secure)
     return _launch("replay", replay, opts, format_replay, args.json)
 
 
@@ -207,6 +208,8 @@ def add_subcommands(sub, add_controller_args) -> None:
     s.add_argument("--no-sensor-noise", action="store_true")
     s.add_argument("--forecast-error", choices=["none", "low", "medium", "high"])
     s.add_argument("--log-dir", help="keep the processes' logs here")
+    s.add_argument("--router", action="store_true",
+                   help="start a cotwin router and run every process as its client (--connect: where it connects)")
     s.add_argument("--json", action="store_true")
     add_controller_args(s)
     add_zenoh_args(s, building=False)

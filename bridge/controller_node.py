@@ -57,13 +57,15 @@ class _Slot:
 
 def run_controller(*, site: str, building: str, controller: str = "rule", options: dict | None = None, seed: int = 0,
                    source: str = "measurement", scenario: str | Scenario | None = None, listen=(), connect=(),
-                   mode: str = "peer", estimate_wait_s: float = 2.0, config_timeout_s: float = 60.0) -> dict:
+                   mode: str | None = "peer", estimate_wait_s: float = 2.0, config_timeout_s: float = 60.0,
+                   zenoh_file: str | None = None, secure: str | None = None) -> dict:
     """Run the controller node until SIGINT/SIGTERM; returns its counters."""
     if source not in SOURCES:
         raise ValueError(f"source must be one of {SOURCES}, got {source!r}")
     ctrl = build_controller(controller, **(options or {}))  # unknown names fail here, before any session
     sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
-    node = NodeBase("controller", site, building, list(listen), list(connect), mode, announce_on_enter=False)
+    node = NodeBase("controller", site, building, list(listen), list(connect), mode, announce_on_enter=False,
+                    zenoh_file=zenoh_file, secure=secure)
     node.stop.install()
     with node:
         keys = node.keys

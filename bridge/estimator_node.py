@@ -68,15 +68,16 @@ def fetch_scenario(node: NodeBase, timeout_s: float) -> tuple[Scenario, ConfigMs
 
 
 def run_estimator(*, site: str, building: str, estimator: str = "kalman", scenario: str | Scenario | None = None,
-                  listen=(), connect=(), mode: str = "peer", config_timeout_s: float = 60.0,
-                  options: dict | None = None) -> dict:
+                  listen=(), connect=(), mode: str | None = "peer", config_timeout_s: float = 60.0,
+                  options: dict | None = None, zenoh_file: str | None = None, secure: str | None = None) -> dict:
     """Run the estimator node until SIGINT/SIGTERM; returns its counters."""
     from controllers.registry import estimator_names
 
     if estimator not in estimator_names():
         raise ValueError(f"unknown estimator {estimator!r}; known: {', '.join(estimator_names())}")
     sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
-    node = NodeBase("estimator", site, building, list(listen), list(connect), mode, announce_on_enter=False)
+    node = NodeBase("estimator", site, building, list(listen), list(connect), mode, announce_on_enter=False,
+                    zenoh_file=zenoh_file, secure=secure)
     node.stop.install()
     with node:
         keys = node.keys

@@ -7,7 +7,13 @@ so each pair of processes has one direct link; multicast scouting is off and no 
 ``--connect E`` makes every process also connect to E (a Zenoh router, or a peer on another machine);
 ``--listen E`` adds E to the launcher's own session so that processes elsewhere can join through it
 (gossip then introduces them to the other peers; they need listen endpoints of their own).
-``--mode client`` runs every process as a client of the router(s) given by ``--connect``.
+``--mode client`` runs every process as a client of the router(s) given by ``--connect``; ``--router`` starts
+a ``cotwin router`` first (on a free loopback port; it connects to ``--connect`` if given) and runs every
+process as its client.
+
+Secure mode (``--secure DIR``, a folder made by ``cotwin certs``): every link is mutual TLS (the endpoints
+handed out are ``tls/127.0.0.1:<port>``), every process runs as the identity of its role and building, the
+launcher's own session as ``monitor``, and each process enforces the site's access control.
 
 Stop order: the twins end by themselves after the closing measurement; then the controllers and
 estimators get SIGTERM (they undeclare their tokens and publish final diagnostics), then the recorder
@@ -20,6 +26,7 @@ import json
 import logging
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -61,6 +68,12 @@ class RunOptions:
     listen: list[str] = field(default_factory=list)
     connect: list[str] = field(default_factory=list)
     mode: str = "peer"
+    zenoh_file: str | None = None
+    """A Zenoh configuration file every process (and the launcher) opens its session with."""
+    secure: str | None = None
+    """A ``cotwin certs`` folder: mutual TLS and access control for every process."""
+    router: bool = False
+    """Start a ``cotwin router`` and run every process as its client."""
     codec: str = "json"
     """How every process publishes numeric arrays: json lists or compact packed arrays."""
     clock: str = "lockstep"
@@ -85,6 +98,11 @@ class RunOptions:
             raise ValueError(f"buildings must be in 1..50, got {self.buildings}")
         if self.days < 1:
             raise ValueError(f"days must be >= 1, got {self.days}")
+        if self.mode not in ("peer", "client"):
+            raise ValueError(f"mode must be peer or client, got {self.mode!r}")
+        if self.router and self.mode == "client":
+            raise ValueError("--router starts a router and makes every process its client: drop --mode client "
+                             "(--connect then names where the router itself connects)")
         if self.mode == "client" and not self.connect:
             raise ValueError("--mode client needs --connect with the router's endpoint")
 
@@ -122,6 +140,7 @@ class Proc:
         self.out_path = log_dir / f"{self.name}.out"
         cmd = [sys.executable, "-m", "bridge.cli"] + (["-v"] if verbose else []) + argv
         self.cmd = cmd
+        self.endpoint: str | None = None  # where a router child listens
         self._log = open(self.log_path, "w")  # noqa: SIM115 - closed in wait()
         self._out = open(self.out_path, "w")  # noqa: SIM115
         self.popen = subprocess.Popen(cmd, stdout=self._out, stderr=self._log, stdin=subprocess.DEVNULL)
@@ -162,10 +181,14 @@ def stop_processes(procs: list[Proc], timeout: float = 10.0) -> dict[str, int | 
 
 
 def _zenoh_argv(listen: list[str], connect: list[str], mode: str, site: str, building: str | None,
-                codec: str = "json") -> list[str]:
+                codec: str = "json", zenoh_file: str | None = None, secure: str | None = None) -> list[str]:
     argv = ["--site", site, "--mode", mode, "--codec", codec]
     if building is not None:
         argv += ["--building", building]
+    if zenoh_file:
+        argv += ["--zenoh-config", str(zenoh_file)]
+    if secure:
+        argv += ["--secure", str(secure)]
     for ep in listen:
         argv += ["--listen", ep]
     for ep in connect:
@@ -232,19 +255,27 @@ class Mesh:
     """Hands out endpoints: each new process listens on a fresh loopback port and connects to every
     process started before it (plus the user's ``--connect``); in client mode only to the routers."""
 
-    def __init__(self, mode: str, connect: list[str], codec: str = "json"):
+    def __init__(self, mode: str, connect: list[str], codec: str = "json", zenoh_file: str | None = None,
+                 secure: str | None = None):
         self.mode = mode
         self.codec = codec
         self.extra = list(connect)
         self.listening: list[str] = []
+        self.zenoh_file = zenoh_file
+        self.secure = secure
+        self.protocol = "tls" if secure else "tcp"
 
     def endpoints(self) -> tuple[list[str], list[str]]:
         if self.mode != "peer":
             return [], list(self.extra)
-        mine = loopback_endpoint()
+        mine = loopback_endpoint(protocol=self.protocol)
         earlier = list(self.listening) + self.extra
         self.listening.append(mine)
         return [mine], earlier
+
+    def argv(self, listen: list[str], connect: list[str], site: str, building: str | None) -> list[str]:
+        """The Zenoh options of one child process."""
+        return _zenoh_argv(listen, connect, self.mode, site, building, self.codec, self.zenoh_file, self.secure)
 
 
 def start_helpers(mesh: Mesh, *, site: str, buildings: list[str], record: Path | None, serve: bool, estimator: str,
@@ -256,19 +287,19 @@ def start_helpers(mesh: Mesh, *, site: str, buildings: list[str], record: Path |
     if record is not None:
         ls, cn = mesh.endpoints()
         argv = ["record", "--out", str(record)] + (["--serve"] if serve else [])
-        zargs = _zenoh_argv(ls, cn, mesh.mode, site, None, mesh.codec)
+        zargs = mesh.argv(ls, cn, site, None)
         procs.append(Proc("recorder", None, argv + zargs, log_dir, verbose))
     for b in buildings:
         if estimator != "none":
             ls, cn = mesh.endpoints()
             argv = ["estimate", "--estimator", estimator] + scen
-            zargs = _zenoh_argv(ls, cn, mesh.mode, site, b, mesh.codec)
+            zargs = mesh.argv(ls, cn, site, b)
             procs.append(Proc("estimator", b, argv + zargs, log_dir, verbose))
         if controller is not None:
             ls, cn = mesh.endpoints()
             argv = ["control", "--controller", controller, "--seed", str(seed),
                     "--source", "measurement" if estimator == "none" else "estimate"] + ctrl_argv + scen
-            zargs = _zenoh_argv(ls, cn, mesh.mode, site, b, mesh.codec)
+            zargs = mesh.argv(ls, cn, site, b)
             procs.append(Proc("controller", b, argv + zargs, log_dir, verbose))
     return procs
 
@@ -300,6 +331,38 @@ def stop_helpers(helpers: list[Proc]) -> dict[str, int | None]:
     return rcs
 
 
+def start_router(site: str, listen: list[str], connect: list[str], log_dir: Path, verbose: bool,
+                 zenoh_file: str | None, secure: str | None, timeout_s: float) -> Proc:
+    """A ``cotwin router`` child on a free loopback port (plus ``listen``), connected to ``connect``; returns
+    once it accepts connections (its ``endpoint`` attribute is where to connect)."""
+    endpoint = loopback_endpoint(protocol="tls" if secure else "tcp")
+    argv = ["router"]
+    for ep in [endpoint] + listen:
+        argv += ["--listen", ep]
+    for ep in connect:
+        argv += ["--connect", ep]
+    argv += ["--site", site] + (["--zenoh-config", str(zenoh_file)] if zenoh_file else []) + \
+        (["--secure", str(secure)] if secure else [])
+    proc = Proc("router", None, argv, log_dir, verbose)
+    proc.endpoint = endpoint
+    port = int(endpoint.rsplit(":", 1)[1])
+    deadline = time.monotonic() + timeout_s
+    while True:
+        rc = proc.poll()
+        if rc is not None:
+            raise RuntimeError(f"router exited with {rc} before the run started:\n{proc.log_tail()}")
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return proc
+        except OSError:
+            if time.monotonic() > deadline:
+                proc.terminate()
+                proc.wait(5)
+                raise RuntimeError(f"the router did not listen on {endpoint} within {timeout_s:.0f} s:\n"
+                                   f"{proc.log_tail()}") from None
+            time.sleep(0.05)
+
+
 def run(opts: RunOptions) -> dict:
     """Start the processes, run lockstep to the end, stop them; the KPIs and where things are."""
     import zenoh
@@ -329,12 +392,27 @@ def run(opts: RunOptions) -> dict:
                     "buildings": {}, "complete": False}
     if note:
         result["note"] = note
-    mesh = Mesh(opts.mode, opts.connect, opts.codec)
-    my_listen, my_connect = mesh.endpoints()
-    session = zenoh.open(zenoh_config(my_listen + list(opts.listen), my_connect, opts.mode))
-    watcher = _Watcher(session, opts.site, len(dates) * sc.params.slots_per_day * len(buildings), opts.progress)
+    if opts.secure:
+        from .security import check_site
+
+        check_site(opts.secure, opts.site, buildings)
     procs: list[Proc] = []
+    session = watcher = None
     try:
+        if opts.router:  # every process (and this one) a client of a router of our own
+            router = start_router(opts.site, list(opts.listen), list(opts.connect), log_dir, opts.verbose,
+                                  opts.zenoh_file, opts.secure, opts.start_timeout_s)
+            procs.append(router)
+            result["router"] = router.endpoint
+            mesh = Mesh("client", [router.endpoint], opts.codec, opts.zenoh_file, opts.secure)
+            extra_listen = []
+        else:
+            mesh = Mesh(opts.mode, opts.connect, opts.codec, opts.zenoh_file, opts.secure)
+            extra_listen = list(opts.listen)
+        my_listen, my_connect = mesh.endpoints()
+        session = zenoh.open(zenoh_config(my_listen + extra_listen, my_connect, mesh.mode, zenoh_file=opts.zenoh_file,
+                                          secure=opts.secure, role="monitor", site=opts.site))
+        watcher = _Watcher(session, opts.site, len(dates) * sc.params.slots_per_day * len(buildings), opts.progress)
         helpers = start_helpers(mesh, site=opts.site, buildings=buildings, record=record, serve=opts.serve,
                                 estimator=opts.estimator, controller=controller, seed=opts.seed,
                                 ctrl_argv=ctrl_argv, scenario=None, log_dir=log_dir, verbose=opts.verbose)
@@ -353,7 +431,7 @@ def run(opts: RunOptions) -> dict:
                 argv.append("--no-sensor-noise")
             if opts.forecast_error:
                 argv += ["--forecast-error", opts.forecast_error]
-            zargs = _zenoh_argv(ls, cn, opts.mode, opts.site, b, opts.codec)
+            zargs = mesh.argv(ls, cn, opts.site, b)
             twins[b] = Proc("twin", b, argv + zargs, log_dir, opts.verbose)
             procs.append(twins[b])
         log.info("run: %d processes, logs in %s", len(procs), log_dir)
@@ -366,6 +444,8 @@ def run(opts: RunOptions) -> dict:
         twin_rc = {b: p.wait(5) for b, p in twins.items()}
         rcs = stop_helpers(helpers)
         rcs.update({f"twin-{b}": rc for b, rc in twin_rc.items()})
+        if opts.router:
+            rcs.update(stop_processes([router]))
         result["exit_codes"] = rcs
         complete = True
         for b, p in twins.items():
@@ -402,11 +482,13 @@ def run(opts: RunOptions) -> dict:
         log.error("run: logs of the processes are in %s", log_dir)
         raise
     finally:
-        watcher.close()
+        if watcher is not None:
+            watcher.close()
         leftover = [p for p in procs if p.poll() is None]
         if leftover:
             stop_processes(leftover, timeout=5)
-        session.close()
+        if session is not None:
+            session.close()
         if not keep_logs:
             shutil.rmtree(log_dir, ignore_errors=True)
 

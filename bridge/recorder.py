@@ -275,14 +275,15 @@ def _flush_takes_blocking() -> bool:
 
 
 def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", serve: bool = False, grpc_port: int = 9876,
-                 grpc_bind: str = "127.0.0.1", listen=(), connect=(), mode: str = "peer",
-                 config_timeout_s: float = 5.0) -> dict:
+                 grpc_bind: str = "127.0.0.1", listen=(), connect=(), mode: str | None = "peer",
+                 config_timeout_s: float = 5.0, zenoh_file: str | None = None, secure: str | None = None) -> dict:
     """Record ``cotwin/<site>/**`` until SIGINT/SIGTERM; returns counts and the path."""
     path = Path(path) if path else default_recording_path()
     if path.suffix != ".rrd":
         raise ValueError(f"a recording path must end in .rrd, got {str(path)!r}")
     recorder = Recorder(path, serve=serve, grpc_port=grpc_port, grpc_bind=grpc_bind)
-    node = NodeBase("recorder", site, SITE_BUILDING, list(listen), list(connect), mode, inbox_size=100_000)
+    node = NodeBase("recorder", site, SITE_BUILDING, list(listen), list(connect), mode, inbox_size=100_000,
+                    zenoh_file=zenoh_file, secure=secure)
     node.stop.install()
     asked: set[str] = set()
 

@@ -58,6 +58,10 @@ class ReplayOptions:
     listen: list[str] = field(default_factory=list)
     connect: list[str] = field(default_factory=list)
     mode: str = "peer"
+    zenoh_file: str | None = None
+    """A Zenoh configuration file for the replay's session and the processes it starts."""
+    secure: str | None = None
+    """A ``cotwin certs`` folder: the replay runs as ``replay.<site>``, its processes as their identities."""
     log_dir: str | None = None
     start_timeout_s: float = 90.0
     verbose: bool = True
@@ -144,9 +148,14 @@ def replay(opts: ReplayOptions) -> dict:
     controller = None
     if opts.launch:
         controller, _h, _note = resolve_controller(opts.controller, dict(opts.options))
-    mesh = Mesh(opts.mode, opts.connect)
+    mesh = Mesh(opts.mode, opts.connect, zenoh_file=opts.zenoh_file, secure=opts.secure)
     ls, cn = mesh.endpoints()
-    session = zenoh.open(zenoh_config(ls + list(opts.listen), cn, opts.mode))
+    if opts.secure:
+        from .security import check_site
+
+        check_site(opts.secure, site, [k.building for k in keys.values()])
+    session = zenoh.open(zenoh_config(ls + list(opts.listen), cn, opts.mode, zenoh_file=opts.zenoh_file,
+                                      secure=opts.secure, role="replay", site=site))
     stop = StopFlag().install()
     inbox = Inbox()
     stop.watch(inbox)

@@ -12,18 +12,21 @@ from __future__ import annotations
 import collections
 import json
 import logging
+import os
 import signal
 import socket
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import zenoh
 
 from .keys import SITE_BUILDING, Keys, check_id, parse_key
 from .messages import Context, Diagnostics, Message, MessageError, decode, encode, jsonable
 
-__all__ = ["zenoh_config", "free_port", "loopback_endpoint", "Inbox", "Received", "Counters", "Liveliness",
+__all__ = ["zenoh_config", "zenoh_settings", "read_zenoh_file", "free_port", "loopback_endpoint", "Inbox", "Received",
+           "Counters", "Liveliness",
            "StopFlag", "add_zenoh_args", "zenoh_options", "NodeBase", "DEFAULT_SITE", "DEFAULT_BUILDING"]
 
 log = logging.getLogger("cotwin.bridge")
@@ -32,27 +35,104 @@ DEFAULT_SITE = "kolkata"
 DEFAULT_BUILDING = "b1"
 
 
-def zenoh_config(listen: list[str] | None = None, connect: list[str] | None = None, mode: str = "peer",
-                 multicast: bool = False) -> zenoh.Config:
-    """A Zenoh configuration: peer mode, multicast scouting off, explicit endpoints.
+#: cotwin's defaults under any configuration file: peer mode, no multicast scouting, no endpoints (Zenoh's own
+#: default would listen on every interface), and no scouting delay in open() (with explicit endpoints there is
+#: nothing to scout; links come up in the background and the processes wait for each other's tokens instead)
+DEFAULT_SETTINGS = {"mode": "peer", "scouting": {"multicast": {"enabled": False}, "delay": 0},
+                    "listen": {"endpoints": []}, "connect": {"endpoints": []}}
+MODES = ("peer", "client", "router")
 
-    ``mode`` may be ``client`` to go through a Zenoh router (then ``connect`` names the router).
+
+def _merge(base: dict, over: dict) -> dict:
+    """``over`` merged into ``base`` (nested objects merged key by key, anything else replaced)."""
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(base.get(k), dict):
+            _merge(base[k], v)
+        else:
+            base[k] = v
+    return base
+
+
+def read_zenoh_file(path: str | os.PathLike) -> dict:
+    """A Zenoh configuration file (JSON5, Zenoh's own format) as a dict; clear errors naming the file."""
+    import json5
+
+    try:
+        text = Path(path).read_text()
+    except FileNotFoundError:
+        raise FileNotFoundError(f"Zenoh configuration {str(path)!r}: no such file") from None
+    try:
+        conf = json5.loads(text)
+    except ValueError as e:
+        raise ValueError(f"Zenoh configuration {str(path)!r} is not valid JSON5: {e}") from None
+    if not isinstance(conf, dict):
+        raise ValueError(f"Zenoh configuration {str(path)!r} must hold one object, got {type(conf).__name__}")
+    return conf
+
+
+def _endpoints(settings: dict, section: str) -> list[str]:
+    eps = settings.get(section, {}).get("endpoints", [])
+    if isinstance(eps, dict):  # per-mode lists
+        return [e for v in eps.values() for e in (v or [])]
+    return list(eps or [])
+
+
+def zenoh_settings(listen: list[str] | None = None, connect: list[str] | None = None, mode: str | None = None,
+                   multicast: bool = False, *, zenoh_file: str | None = None, secure: str | None = None,
+                   role: str | None = None, site: str | None = None, building: str | None = None) -> dict:
+    """The settings a process opens its session with, as a dict, in order of precedence:
+
+    1. cotwin's defaults (:data:`DEFAULT_SETTINGS`; ``multicast`` turns multicast scouting on);
+    2. the file ``zenoh_file`` (``--zenoh-config``), else the file named by ``ZENOH_CONFIG``, if any;
+    3. what the command line says: ``mode``, ``listen`` and ``connect`` endpoints (when given);
+    4. secure mode (``--secure DIR``): TLS links only, the certificate of this process's identity (from
+       ``role``, ``site`` and ``building``), the site's access control (:mod:`bridge.security`).
     """
-    if mode not in ("peer", "client"):
-        raise ValueError(f"zenoh mode must be 'peer' or 'client', got {mode!r}")
+    if mode is not None and mode not in MODES:
+        raise ValueError(f"zenoh mode must be one of {', '.join(MODES)}, got {mode!r}")
     for ep in (listen or []) + (connect or []):
         if "/" not in ep:
             raise ValueError(f"a Zenoh endpoint looks like tcp/127.0.0.1:7447, got {ep!r}")
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
-    # with explicit endpoints there is nothing to scout: do not wait the default 500 ms in open(); links
-    # come up in the background and the processes wait for each other's liveliness tokens instead
-    conf.insert_json5("scouting/delay", "0")
-    if mode == "peer":
-        conf.insert_json5("listen/endpoints", json.dumps(list(listen or [])))
-    conf.insert_json5("connect/endpoints", json.dumps(list(connect or [])))
-    return conf
+    settings = json.loads(json.dumps(DEFAULT_SETTINGS))
+    settings["scouting"]["multicast"]["enabled"] = bool(multicast)
+    path = zenoh_file or os.environ.get("ZENOH_CONFIG") or None
+    if path:
+        _merge(settings, read_zenoh_file(path))
+    if mode is not None:
+        settings["mode"] = mode
+    if listen:
+        if settings["mode"] == "client":
+            raise ValueError(f"a Zenoh client does not listen; drop --listen {' '.join(listen)} or use peer mode")
+        settings.setdefault("listen", {})["endpoints"] = list(listen)
+    if connect:
+        settings.setdefault("connect", {})["endpoints"] = list(connect)
+    if settings["mode"] == "client":
+        settings.setdefault("listen", {})["endpoints"] = []
+    if secure:
+        from .security import SECURE_PROTOCOLS, secure_settings
+
+        if role is None or site is None:
+            raise ValueError("secure mode needs the process's role and site to pick its certificate")
+        _merge(settings, secure_settings(secure, role, site, building))
+        for section in ("listen", "connect"):
+            for ep in _endpoints(settings, section):
+                if ep.split("/", 1)[0] not in SECURE_PROTOCOLS:
+                    raise ValueError(f"secure mode: endpoint {ep!r} ({section}) is not TLS; use "
+                                     f"tls/{ep.split('/', 1)[-1]}")
+    return settings
+
+
+def zenoh_config(listen: list[str] | None = None, connect: list[str] | None = None, mode: str | None = None,
+                 multicast: bool = False, **kw) -> zenoh.Config:
+    """A Zenoh configuration built by :func:`zenoh_settings` (same arguments). By default: peer mode,
+    multicast scouting off, explicit endpoints only; ``mode`` may be ``client`` to go through a Zenoh router
+    (then ``connect`` names the router) or ``router`` (``cotwin router``)."""
+    settings = zenoh_settings(listen, connect, mode, multicast, **kw)
+    try:
+        return zenoh.Config.from_json5(json.dumps(settings))
+    except Exception as e:  # zenoh.ZError: a field Zenoh does not know, a bad value
+        src = kw.get("zenoh_file") or os.environ.get("ZENOH_CONFIG")
+        raise ValueError(f"Zenoh rejected the configuration{f' (from {src})' if src else ''}: {e}") from None
 
 
 def free_port() -> int:
@@ -62,8 +142,9 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def loopback_endpoint(port: int | None = None) -> str:
-    return f"tcp/127.0.0.1:{port or free_port()}"
+def loopback_endpoint(port: int | None = None, protocol: str = "tcp") -> str:
+    """``tcp/127.0.0.1:<port>`` (a free port unless given); ``protocol`` ``tls`` for secure mode."""
+    return f"{protocol}/127.0.0.1:{port or free_port()}"
 
 
 @dataclass
@@ -200,26 +281,39 @@ class StopFlag:
 
 
 # ---------------------------------------------------------------------------------------------
-def add_zenoh_args(p, *, building: bool = True) -> None:
-    """The endpoint and identity options every process takes (defined once)."""
+def add_zenoh_args(p, *, building: bool = True, modes: tuple[str, ...] = ("peer", "client"),
+                   codec: bool = True) -> None:
+    """The endpoint, security and identity options every process takes (defined once)."""
     g = p.add_argument_group("zenoh")
     g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                   help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+                   help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (tls/... in secure mode; repeatable)")
     g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint of a peer or router to connect to (repeatable)")
-    g.add_argument("--mode", choices=["peer", "client"], default="peer",
-                   help="peer (default, peer-to-peer) or client (through a Zenoh router given by --connect)")
+    if len(modes) > 1:
+        g.add_argument("--mode", choices=list(modes), default=None,
+                       help=f"{' or '.join(modes)} (default: the configuration file's, else {modes[0]}); "
+                            "client: through a Zenoh router given by --connect")
+    g.add_argument("--zenoh-config", dest="zenoh_file", metavar="FILE",
+                   help="a Zenoh configuration file (JSON5, Zenoh's own format; default: $ZENOH_CONFIG if set); "
+                        "the options above override its mode and endpoints")
+    g.add_argument("--secure", metavar="DIR",
+                   help="secure mode: mutual TLS with this process's certificate and the site's access control, "
+                        "from a folder made by 'cotwin certs' (endpoints must be tls/...)")
     g.add_argument("--site", default=DEFAULT_SITE, help=f"site id (default {DEFAULT_SITE})")
-    g.add_argument("--codec", choices=["json", "compact"], default="json",
-                   help="how this process publishes numeric arrays: plain JSON lists (default) or packed "
-                        "base64 float64 (compact; every process decodes both)")
+    if codec:
+        g.add_argument("--codec", choices=["json", "compact"], default="json",
+                       help="how this process publishes numeric arrays: plain JSON lists (default) or packed "
+                            "base64 float64 (compact; every process decodes both)")
     if building:
         g.add_argument("--building", default=DEFAULT_BUILDING, help=f"building id (default {DEFAULT_BUILDING})")
 
 
 def zenoh_options(args) -> dict:
+    """The keyword arguments of a process's ``run_*`` function from the options of :func:`add_zenoh_args`."""
     set_codec(getattr(args, "codec", "json"))
-    return dict(listen=list(args.listen), connect=list(args.connect), mode=args.mode)
+    return dict(listen=list(args.listen), connect=list(args.connect), mode=getattr(args, "mode", None),
+                zenoh_file=args.zenoh_file,
+                secure=args.secure)
 
 
 #: how this process publishes (one process, one choice): see :func:`bridge.messages.encode`
@@ -247,11 +341,16 @@ class NodeBase:
     building: str
     listen: list[str] = field(default_factory=list)
     connect: list[str] = field(default_factory=list)
-    mode: str = "peer"
+    mode: str | None = "peer"
+    """peer, client or router; None: the configuration file's (else peer)."""
     inbox_size: int = 10_000
     announce_on_enter: bool = True
     """Declare the liveliness token on entry; False: the process calls :meth:`announce` once it is
     ready (peers take the token to mean "ready": the twin starts slot 0 when it sees it)."""
+    zenoh_file: str | None = None
+    """A Zenoh configuration file under the options above (``--zenoh-config``; else ``$ZENOH_CONFIG``)."""
+    secure: str | None = None
+    """A ``cotwin certs`` folder: mutual TLS as this process's identity, the site's access control."""
 
     def __post_init__(self) -> None:
         check_id(self.role, "role")
@@ -276,7 +375,8 @@ class NodeBase:
 
     # -- lifecycle
     def __enter__(self) -> NodeBase:
-        conf = zenoh_config(self.listen, self.connect, self.mode)
+        conf = zenoh_config(self.listen, self.connect, self.mode, zenoh_file=self.zenoh_file, secure=self.secure,
+                            role=self.role, site=self.site, building=self.building)
         self.session = zenoh.open(conf)
         if self.announce_on_enter:
             self.announce()

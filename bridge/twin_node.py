@@ -337,9 +337,10 @@ class _Twin:
         return out
 
 
-def run_twin(opts: TwinOptions, *, site: str, building: str, listen=(), connect=(), mode: str = "peer") -> dict:
+def run_twin(opts: TwinOptions, *, site: str, building: str, listen=(), connect=(), mode: str | None = "peer",
+             zenoh_file: str | None = None, secure: str | None = None) -> dict:
     """Run the twin node to the end of its days (or until SIGINT/SIGTERM); returns its summary."""
-    node = NodeBase("twin", site, building, list(listen), list(connect), mode)
+    node = NodeBase("twin", site, building, list(listen), list(connect), mode, zenoh_file=zenoh_file, secure=secure)
     twin = _Twin(opts, node)  # loads the scenario first: bad input fails before any session opens
     node.stop.install()
     with node:
