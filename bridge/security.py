@@ -188,6 +188,9 @@ class SiteFiles:
 
     root: Path
 
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "root", Path(self.root))
+
     @property
     def site_json(self) -> Path:
         return self.root / "site.json"
