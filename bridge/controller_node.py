@@ -108,6 +108,7 @@ def run_controller(*, site: str, building: str, controller: str = "rule", option
                     if msg.slot > last_acted:
                         slot = pending.setdefault(msg.slot, _Slot())
                         if isinstance(msg, Measurement):
+                            node.plant_done = bool(msg.final)
                             slot.m = msg
                             slot.t_m = item.t_wall
                         elif isinstance(msg, ForecastMsg):

@@ -109,6 +109,7 @@ def run_estimator(*, site: str, building: str, estimator: str = "kalman", scenar
                 continue
             if not isinstance(msg, Measurement):
                 continue
+            node.plant_done = bool(msg.final)
             if previous is not None and msg.slot <= previous.slot:
                 if msg.slot == 0 and previous.slot > 0:  # a new run (or a replay) from the start: start afresh
                     log.info("estimator: slot 0 again: a new run, resetting")

@@ -32,6 +32,8 @@ __all__ = ["zenoh_config", "zenoh_settings", "read_zenoh_file", "free_port", "lo
 log = logging.getLogger("cotwin.bridge")
 
 DEFAULT_SITE = "kolkata"
+#: roles that play the plant: their tokens' loss means no more measurements
+PLANT_ROLES = ("twin", "replay")
 DEFAULT_BUILDING = "b1"
 
 
@@ -372,6 +374,10 @@ class NodeBase:
         """Slots of the run, once known (from the config): messages for later slots are refused."""
         self.extra_diagnostics: dict = {}
         self.last_header: dict | None = None
+        self.lost: collections.Counter = collections.Counter()
+        """Tokens of this building's other processes that vanished, by role."""
+        self.plant_done = False
+        """The last measurement seen was the plant's closing one (set by the processes that read them)."""
 
     # -- lifecycle
     def __enter__(self) -> NodeBase:
@@ -418,7 +424,29 @@ class NodeBase:
             self._token = self.session.liveliness().declare_token(self.keys.alive(self.role))
 
     def _on_liveliness(self, key: str, alive: bool) -> None:
-        log.info("%s: %s %s", self.role, key, "alive" if alive else "gone")
+        """A token of this building's other processes that vanishes (a process that stopped, died, or lost its
+        link) is a warning, and counted (``lost`` in diagnostics); the plant's after its closing measurement is
+        not. A process never exits because another one is gone: it waits for it (or goes on without it)."""
+        info = parse_key(key)
+        if info is None or info.building != self.building or info.role == self.role:
+            log.info("%s: %s %s", self.role, key, "alive" if alive else "gone")
+        elif not alive:
+            self.lost[info.role] += 1
+            if info.role in PLANT_ROLES and self.plant_done:
+                log.info("%s %s: the %s left after its closing measurement", self.role, self.building, info.role)
+            elif info.role in PLANT_ROLES:
+                log.warning("%s %s: the plant (%s) is gone (its token %s vanished); waiting for it to come back "
+                            "(a new run from slot 0 starts afresh; SIGINT/SIGTERM to stop)", self.role, self.building,
+                            info.role, key)
+            else:
+                log.warning("%s %s: the %s is gone (its token %s vanished); going on without it",
+                            self.role, self.building, info.role, key)
+        else:
+            if info.role in PLANT_ROLES:
+                self.plant_done = False
+            back = self.lost[info.role] > 0
+            (log.warning if back else log.info)("%s %s: the %s is %s", self.role, self.building, info.role,
+                                                "back" if back else "alive")
         self.inbox.wake()
 
     # -- traffic
@@ -491,7 +519,8 @@ class NodeBase:
         return Diagnostics(**header, role=self.role, data=jsonable(data))
 
     def diagnostics_data(self) -> dict:
-        return {"counters": self.counters.as_dict(), "dropped": self.inbox.dropped, **self.extra_diagnostics}
+        return {"counters": self.counters.as_dict(), "dropped": self.inbox.dropped, "lost": dict(self.lost),
+                **self.extra_diagnostics}
 
     def publish_diagnostics(self, header: dict | None = None, final: bool = False, **data) -> None:
         if self.session is None or (header is None and self.last_header is None):

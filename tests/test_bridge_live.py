@@ -5,14 +5,13 @@
 - every measurement published is in the recording, and ``inspect`` recomputes the same KPIs;
 - replaying the recording into the (deterministic) rule controller reproduces the live commands;
 - garbage on every key is rejected and counted while the run goes on, unchanged;
-- killing the controller makes the twin fall back, and a new controller takes over again;
+- (pauses and kills of every process: test_faults.py)
 - the example hardware adapter runs with the estimator and a controller.
 """
 
 from __future__ import annotations
 
 import json
-import signal
 import subprocess
 import sys
 import threading
@@ -22,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from live_helpers import end, spawn
 
 from bridge.inspect import inspect_recording, read_recording
 from bridge.keys import Keys
@@ -39,21 +39,6 @@ pytestmark = pytest.mark.timeout(180)
 def cotwin(*args, timeout=120.0, **kw) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "bridge.cli", *args], capture_output=True, text=True,
                           timeout=timeout, cwd=ROOT, **kw)
-
-
-def spawn(*args, log: Path) -> subprocess.Popen:
-    f = open(log, "w")  # noqa: SIM115 - closed when the process is reaped by the OS
-    return subprocess.Popen([sys.executable, "-m", "bridge.cli", "-v", *args], stdout=f, stderr=f, cwd=ROOT)
-
-
-def end(p: subprocess.Popen) -> None:
-    if p.poll() is None:
-        p.send_signal(signal.SIGTERM)
-        try:
-            p.wait(15)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(5)
 
 
 def assert_kpis_equal(a: dict, b: dict, rtol: float = KPI_RTOL) -> None:
@@ -225,66 +210,6 @@ def test_garbage_on_every_key_is_rejected_and_counted_while_the_run_goes_on(tmp_
         assert info["rejected"].get(key, 0) > 0, (key, info["rejected"])
     assert info["messages"]["cotwin/kolkata/b1/measurement"] == 49
     assert sent["n"] > 100
-
-
-# ---------------------------------------------------------------------------------------------
-def test_killing_the_controller_makes_the_twin_fall_back_and_a_new_one_takes_over(tmp_path):
-    keys = Keys("kolkata", "b1")
-    ep_test, ep_twin, ep_c1, ep_c2 = (loopback_endpoint() for _ in range(4))
-    seen: dict[int, Measurement] = {}
-    cv = threading.Condition()
-
-    def on_measurement(sample):
-        m = decode(sample.payload.to_bytes(), kind="measurement")
-        with cv:
-            seen[m.slot] = m
-            cv.notify_all()
-
-    def wait_until(pred, timeout):
-        deadline = time.monotonic() + timeout
-        with cv:
-            while not pred() and time.monotonic() < deadline:
-                cv.wait(0.1)
-            return pred()
-
-    procs = []
-    with zenoh.open(zenoh_config([ep_test], [])) as session:
-        sub = session.declare_subscriber(keys.measurement, on_measurement)
-        try:
-            # realtime clock: 0.3 s of wall time per 30-minute slot, 0.25 s to answer
-            twin = spawn("twin", "--scenario", SCENARIO, "--no-sensor-noise", "--clock", "realtime", "--speed", "6000",
-                         "--timeout", "0.25", "--absent-wait", "0.25", "--wait-for", "controller",
-                         "--summary", str(tmp_path / "summary.json"), "--listen", ep_twin, "--connect", ep_test,
-                         log=tmp_path / "twin.log")
-            procs.append(twin)
-            first = spawn("control", "--controller", "rule", "--source", "measurement", "--listen", ep_c1,
-                          "--connect", ep_twin, "--connect", ep_test, log=tmp_path / "controller1.log")
-            procs.append(first)
-            assert wait_until(lambda: len(seen) >= 6, 90), "the run did not start"
-            first.send_signal(signal.SIGKILL)  # an abrupt death: no goodbye, the token vanishes with the link
-            first.wait(10)
-            with cv:
-                killed_at = max(seen)
-            assert wait_until(lambda: any(m.fallback for m in seen.values()), 20), "the twin did not fall back"
-            second = spawn("control", "--controller", "rule", "--source", "measurement", "--listen", ep_c2,
-                           "--connect", ep_twin, "--connect", ep_test, log=tmp_path / "controller2.log")
-            procs.append(second)
-            twin.wait(120)
-            assert twin.returncode == 0, (tmp_path / "twin.log").read_text()[-3000:]
-        finally:
-            for p in procs:
-                end(p)
-            sub.undeclare()
-    summary = json.loads((tmp_path / "summary.json").read_text())
-    fb = summary["fallback_slots"]
-    assert summary["complete"] and fb, summary["fallback_slots"]
-    assert min(fb) >= killed_at - 1, (fb, killed_at)           # fallback came with the kill, not before
-    assert max(fb) < 47, fb                                      # ... and control came back before the end
-    assert not seen[48].fallback and seen[48].final
-    flagged = sorted(k - 1 for k, m in seen.items() if m.fallback)
-    assert flagged == fb                                         # the measurements say so, slot by slot
-    log = (tmp_path / "twin.log").read_text()
-    assert "local fallback" in log and "commands are back" in log
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,0 +1,98 @@
+"""Helpers of the live tests: child processes of ``python -m bridge.cli`` and a watcher of one building's
+measurements and commands on a real Zenoh session."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+
+from bridge.keys import Keys
+from bridge.messages import CommandMsg, Measurement, decode
+from bridge.session import zenoh_config
+
+ROOT = Path(__file__).resolve().parents[1]
+B1 = Keys("kolkata", "b1")
+
+
+def spawn(*args, log: Path) -> subprocess.Popen:
+    """``python -m bridge.cli -v ARGS`` with its output in ``log``."""
+    f = open(log, "w")  # noqa: SIM115 - closed when the process is reaped by the OS
+    return subprocess.Popen([sys.executable, "-m", "bridge.cli", "-v", *args], stdout=f, stderr=f, cwd=ROOT)
+
+
+def end(p: subprocess.Popen) -> None:
+    """SIGCONT (it may be stopped), SIGTERM, then SIGKILL if it does not go."""
+    if p.poll() is None:
+        os.kill(p.pid, signal.SIGCONT)
+        p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(15)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(5)
+
+
+class Watch:
+    """A peer listening on ``endpoint`` that keeps the measurements and commands of one building by slot."""
+
+    def __init__(self, endpoint: str, keys: Keys = B1, **conf):
+        self.measurements: dict[int, Measurement] = {}
+        self.commands: dict[int, list[CommandMsg]] = {}
+        self.cv = threading.Condition()
+        self.session = zenoh.open(zenoh_config([endpoint], [], "peer", **conf))
+        self.subs = [self.session.declare_subscriber(keys.measurement, self._on),
+                     self.session.declare_subscriber(keys.command, self._on)]
+
+    def _on(self, sample) -> None:
+        msg = decode(sample.payload.to_bytes())
+        with self.cv:
+            if isinstance(msg, Measurement):
+                self.measurements[msg.slot] = msg
+            elif isinstance(msg, CommandMsg):
+                self.commands.setdefault(msg.slot, []).append(msg)
+            self.cv.notify_all()
+
+    @property
+    def slot(self) -> int:
+        """The newest measurement's slot (-1 before the first)."""
+        with self.cv:
+            return max(self.measurements, default=-1)
+
+    def wait_until(self, pred, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        with self.cv:
+            while not pred() and time.monotonic() < deadline:
+                self.cv.wait(0.05)
+            return pred()
+
+    def wait_slot(self, k: int, timeout: float = 60.0) -> int:
+        """Wait for the measurement of slot ``k`` (or later); the newest slot."""
+        assert self.wait_until(lambda: max(self.measurements, default=-1) >= k, timeout), \
+            f"no measurement of slot {k} within {timeout} s (newest {self.slot})"
+        return self.slot
+
+    def flagged_fallback(self) -> list[int]:
+        """Slots the twin ran on its fallback, as its measurements say (measurement k+1 flags slot k)."""
+        with self.cv:
+            return sorted(k - 1 for k, m in self.measurements.items() if m.fallback)
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+        self.session.close()
+
+
+def pause(p: subprocess.Popen, seconds: float) -> None:
+    """SIGSTOP the process for ``seconds``, then SIGCONT."""
+    os.kill(p.pid, signal.SIGSTOP)
+    try:
+        time.sleep(seconds)
+    finally:
+        os.kill(p.pid, signal.SIGCONT)

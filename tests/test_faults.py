@@ -1,0 +1,228 @@
+"""Fault injection with real processes over real Zenoh on loopback: each live process is paused (SIGSTOP,
+then SIGCONT) and killed (SIGKILL: no goodbye, its token vanishes with its links) in the middle of a run,
+and the outcome docs/protocol.md promises is checked (section "Faults: what each process does when another
+one stops").
+
+The twin runs on the realtime clock, 0.25 s of wall time per 30-minute slot (``--speed 7200``), so that
+a fault lands mid-run; a pause lasts 1.5 s (about six slots), well inside Zenoh's 10 s link lease.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+
+import pytest
+from live_helpers import Watch, end, pause, spawn
+
+from bridge.inspect import inspect_recording, read_recording
+from bridge.session import loopback_endpoint
+
+SCENARIO = "kolkata-summer"
+SPEED = "7200"  # 1800 s slots in 0.25 s
+PAUSE_S = 1.5
+pytestmark = pytest.mark.timeout(150)
+
+
+def _twin(tmp_path, ep_twin, connect, summary="summary.json", log="twin.log", wait_for="controller",
+          timeout="0.2", clock="realtime"):
+    args = ["twin", "--scenario", SCENARIO, "--no-sensor-noise", "--clock", clock, "--speed", SPEED,
+            "--timeout", timeout, "--absent-wait", "0.2", "--wait-for", wait_for, "--start-timeout", "60",
+            "--summary", str(tmp_path / summary), "--listen", ep_twin]
+    for ep in connect:
+        args += ["--connect", ep]
+    return spawn(*args, log=tmp_path / log)
+
+
+def _controller(tmp_path, ep, connect, log, source="measurement", extra=()):
+    args = ["control", "--controller", "rule", "--source", source, "--listen", ep, *extra]
+    for c in connect:
+        args += ["--connect", c]
+    return spawn(*args, log=tmp_path / log)
+
+
+def _blocks(slots: list[int]) -> list[list[int]]:
+    """Runs of consecutive slots."""
+    out: list[list[int]] = []
+    for k in slots:
+        if out and k == out[-1][-1] + 1:
+            out[-1].append(k)
+        else:
+            out.append([k])
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+def test_controller_paused_then_killed_the_twin_falls_back_and_hands_back(tmp_path):
+    ep_watch, ep_twin, ep_c1, ep_c2 = (loopback_endpoint() for _ in range(4))
+    watch = Watch(ep_watch)
+    procs = []
+    try:
+        twin = _twin(tmp_path, ep_twin, [ep_watch])
+        procs.append(twin)
+        first = _controller(tmp_path, ep_c1, [ep_twin, ep_watch], "controller1.log")
+        procs.append(first)
+        watch.wait_slot(4)
+        stopped_at = watch.slot
+        pause(first, PAUSE_S)                      # alive (its token stays) but silent
+        resumed_at = watch.slot
+        watch.wait_slot(resumed_at + 4)
+        first.send_signal(signal.SIGKILL)          # gone: the token vanishes with the link
+        first.wait(10)
+        killed_at = watch.slot
+        assert watch.wait_until(lambda: killed_at + 1 in watch.flagged_fallback() or
+                                killed_at + 2 in watch.flagged_fallback(), 10), "no fallback after the kill"
+        procs.append(_controller(tmp_path, ep_c2, [ep_twin, ep_watch], "controller2.log"))
+        twin.wait(90)
+        assert twin.returncode == 0, (tmp_path / "twin.log").read_text()[-3000:]
+    finally:
+        for p in procs:
+            end(p)
+        watch.close()
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["complete"] and summary["slots"] == 48
+    fb = summary["fallback_slots"]
+    assert watch.flagged_fallback() == fb        # the measurements say so, slot by slot
+    paused, killed = [k for k in fb if k < killed_at], [k for k in fb if k >= killed_at]
+    assert len(_blocks(paused)) == 1 and len(_blocks(killed)) == 1, (fb, stopped_at, resumed_at, killed_at)
+    # paused: from the slot it stopped in to at most one slot after it went on again
+    assert stopped_at <= paused[0] <= stopped_at + 1 and resumed_at - 1 <= paused[-1] <= resumed_at + 1, \
+        (paused, stopped_at, resumed_at)
+    # killed: fallback in the slot it died in (or the next, if it had answered that one), back after the restart
+    assert killed[0] in (killed_at, killed_at + 1) and killed[-1] < 47, (killed, killed_at)
+    log = (tmp_path / "twin.log").read_text()
+    assert "no valid command in time (controller alive)" in log  # the pause: it waited the slot out
+    assert "no valid command in time (controller gone)" in log   # the kill: it knew at once
+    assert log.count("commands are back") == 2
+
+
+def test_estimator_paused_then_killed_the_controller_uses_the_measurements_meanwhile(tmp_path):
+    ep_watch, ep_twin, ep_e1, ep_e2, ep_c = (loopback_endpoint() for _ in range(5))
+    watch = Watch(ep_watch)
+    procs = []
+    estimator_args = ["estimate", "--scenario", SCENARIO, "--estimator", "kalman", "--connect", ep_twin,
+                      "--connect", ep_watch]
+    try:
+        twin = _twin(tmp_path, ep_twin, [ep_watch], wait_for="controller,estimator", timeout="1.0")
+        procs.append(twin)
+        est = spawn(*estimator_args, "--listen", ep_e1, log=tmp_path / "estimator1.log")
+        procs.append(est)
+        ctl = _controller(tmp_path, ep_c, [ep_twin, ep_watch, ep_e1, ep_e2], "controller.log", source="estimate",
+                          extra=("--scenario", SCENARIO, "--estimate-wait", "0.08"))
+        procs.append(ctl)
+        watch.wait_slot(4)
+        stopped_at = watch.slot
+        pause(est, PAUSE_S)
+        resumed_at = watch.slot
+        watch.wait_slot(resumed_at + 4)
+        est.send_signal(signal.SIGKILL)
+        est.wait(10)
+        killed_at = watch.slot
+        watch.wait_slot(killed_at + 2)
+        procs.append(spawn(*estimator_args, "--listen", ep_e2, log=tmp_path / "estimator2.log"))
+        twin.wait(90)
+        assert twin.returncode == 0, (tmp_path / "twin.log").read_text()[-3000:]
+    finally:
+        for p in procs:
+            end(p)
+        watch.close()
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["complete"] and summary["fallback_slots"] == []  # the plant never went without a command
+    source = {k: c[0].source for k, c in watch.commands.items()}
+    assert sorted(source) == list(range(48))
+    on_meas = [k for k, s in source.items() if s == "measurement"]
+    blocks = _blocks(on_meas)
+    assert all(source[k] == "estimate" for k in range(stopped_at)), source
+    assert len(blocks) == 2, (blocks, stopped_at, resumed_at, killed_at)
+    paused, killed = blocks
+    assert stopped_at <= paused[0] <= stopped_at + 1 and paused[-1] <= resumed_at + 1, (paused, stopped_at, resumed_at)
+    assert killed[0] in (killed_at, killed_at + 1) and killed[-1] < 47, (killed, killed_at)
+    log = (tmp_path / "controller.log").read_text()
+    assert "the estimator is gone" in log and "the estimator is back" in log
+
+
+def test_recorder_paused_then_killed_the_run_goes_on_and_the_recording_stays_readable(tmp_path):
+    ep_watch, ep_twin, ep_c, ep_r = (loopback_endpoint() for _ in range(4))
+    watch = Watch(ep_watch)
+    rrd = tmp_path / "killed.rrd"
+    procs = []
+    try:
+        twin = _twin(tmp_path, ep_twin, [ep_watch], wait_for="controller,recorder")
+        procs.append(twin)
+        procs.append(_controller(tmp_path, ep_c, [ep_twin, ep_watch], "controller.log"))
+        rec = spawn("record", "--out", str(rrd), "--listen", ep_r, "--connect", ep_twin, "--connect", ep_c,
+                    "--connect", ep_watch, log=tmp_path / "recorder.log")
+        procs.append(rec)
+        watch.wait_slot(4)
+        stopped_at = watch.slot
+        pause(rec, PAUSE_S)
+        resumed_at = watch.slot
+        watch.wait_slot(resumed_at + 6)
+        rec.send_signal(signal.SIGKILL)
+        rec.wait(10)
+        killed_at = watch.slot
+        twin.wait(90)
+        assert twin.returncode == 0, (tmp_path / "twin.log").read_text()[-3000:]
+    finally:
+        for p in procs:
+            end(p)
+        watch.close()
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["complete"] and summary["fallback_slots"] == []  # nobody waits for the recorder
+    with pytest.warns(Warning, match="no footer"):                 # not closed: the kill was abrupt ...
+        info = inspect_recording(rrd)                                # ... and yet readable
+        slots = sorted(m.slot for m in read_recording(rrd).messages("cotwin/kolkata/b1/measurement"))
+    assert set(range(stopped_at)) <= set(slots), slots              # what came before the pause is there
+    assert any(resumed_at < k < killed_at for k in slots), (slots, resumed_at, killed_at)  # and it went on after it
+    assert max(slots) <= killed_at and info["buildings"]["cotwin/kolkata/b1"]["config"]
+
+
+def test_twin_paused_then_killed_the_others_wait_and_a_new_run_starts_afresh(tmp_path):
+    ep_watch, ep_twin, ep_twin2, ep_e, ep_c = (loopback_endpoint() for _ in range(5))
+    watch = Watch(ep_watch)
+    procs = []
+    try:
+        twin = _twin(tmp_path, ep_twin, [ep_watch, ep_e, ep_c], wait_for="controller,estimator", timeout="1.0")
+        procs.append(twin)
+        est = spawn("estimate", "--scenario", SCENARIO, "--listen", ep_e, "--connect", ep_watch,
+                    log=tmp_path / "estimator.log")
+        ctl = _controller(tmp_path, ep_c, [ep_watch, ep_e], "controller.log", source="estimate",
+                          extra=("--scenario", SCENARIO, "--estimate-wait", "0.08"))
+        procs += [est, ctl]
+        watch.wait_slot(4)
+        stopped_at = watch.slot
+        pause(twin, PAUSE_S)
+        watch.wait_slot(stopped_at + 8)
+        caught_up = watch.slot
+        watch.wait_slot(caught_up + 4)
+        twin.send_signal(signal.SIGKILL)
+        twin.wait(10)
+        killed_at = watch.slot
+        # the others notice, say so, and wait (they do not exit)
+        assert watch.wait_until(lambda: "the plant (twin) is gone" in (tmp_path / "controller.log").read_text()
+                                and "the plant (twin) is gone" in (tmp_path / "estimator.log").read_text(), 10)
+        watch.wait_until(lambda: False, 1.0)
+        assert est.poll() is None and ctl.poll() is None
+        first_run = {k: m for k, m in watch.measurements.items()}
+        watch.measurements.clear()
+        watch.commands.clear()
+        # a new twin: a new run from slot 0, lockstep; the same estimator and controller take it
+        twin2 = _twin(tmp_path, ep_twin2, [ep_watch, ep_e, ep_c], summary="summary2.json", log="twin2.log",
+                      wait_for="controller,estimator", timeout="10", clock="lockstep")
+        procs.append(twin2)
+        twin2.wait(90)
+        assert twin2.returncode == 0, (tmp_path / "twin2.log").read_text()[-3000:]
+    finally:
+        for p in procs:
+            end(p)
+        watch.close()
+    # the pause: the slots whose time went by while the twin was stopped ran on its fallback as it caught up
+    fb1 = sorted(k - 1 for k, m in first_run.items() if m.fallback)
+    assert fb1 and len(_blocks(fb1)) == 1 and stopped_at <= fb1[0] <= stopped_at + 1, (fb1, stopped_at)
+    assert fb1[-1] < caught_up + 2 and max(first_run) == killed_at, (fb1, caught_up, killed_at)
+    second = json.loads((tmp_path / "summary2.json").read_text())
+    assert second["complete"] and second["fallback_slots"] == [], second["fallback_slots"]
+    assert sorted(watch.commands) == list(range(48)) and all(c[0].source == "estimate" for c in watch.commands.values())
+    assert "slot 0 again: a new run, resetting" in (tmp_path / "controller.log").read_text()
+    assert "slot 0 again: a new run, resetting" in (tmp_path / "estimator.log").read_text()
+    assert "the twin is back" in (tmp_path / "controller.log").read_text()
