@@ -96,14 +96,22 @@ def main(argv=None) -> int:
     p.add_argument("--start-timeout", type=float, default=60.0, help="wait this long for a controller to appear")
     p.add_argument("--listen", action="append", default=[])
     p.add_argument("--connect", action="append", default=[])
+    p.add_argument("--zenoh-config", metavar="FILE",
+                   help="a Zenoh configuration file, e.g. the plant's zenoh.json5 made by 'cotwin certs' (secure "
+                        "mode: mutual TLS and the site's access control); --listen/--connect override its endpoints")
     p.add_argument("--summary", help="write a JSON summary here at the end")
     args = p.parse_args(argv)
 
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", json.dumps(args.listen))
-    conf.insert_json5("connect/endpoints", json.dumps(args.connect))
+    if args.zenoh_config:  # the site's configuration as it is, endpoints from the command line if given
+        conf = zenoh.Config.from_file(args.zenoh_config)
+    else:  # open, loopback-style defaults: peer mode, no multicast scouting, explicit endpoints only
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"peer"')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+    if args.listen or not args.zenoh_config:
+        conf.insert_json5("listen/endpoints", json.dumps(args.listen))
+    if args.connect or not args.zenoh_config:
+        conf.insert_json5("connect/endpoints", json.dumps(args.connect))
     base = f"cotwin/{args.site}/{args.building}"
     start = dt.date(2024, 5, 20)
     dev = StandInDevice(args.zones, args.slot_s)

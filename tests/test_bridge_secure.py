@@ -189,3 +189,25 @@ def test_cotwin_run_secure_through_a_router_end_to_end(tmp_path, site_dir, simul
     for cn in ("plant.b1.kolkata", "controller.b1.kolkata", "estimator.b1.kolkata", "recorder.kolkata",
                "monitor.kolkata"):
         assert f"({cn}) from tls/127.0.0.1:" in log, cn  # every process came in as a client with its identity
+
+
+def test_the_example_plant_adapter_runs_secure_with_its_generated_zenoh_config(tmp_path, site_dir):
+    """docs/hil.md's secure session: the adapter (no cotwin import) loads plant.b1.kolkata/zenoh.json5 as made by
+    cotwin certs; the controller runs with --secure; every slot gets a command over mutual TLS."""
+    from live_helpers import end, spawn
+
+    ep_hw, ep_ctl = loopback_endpoint(protocol="tls"), loopback_endpoint(protocol="tls")
+    ctl = spawn("control", "--scenario", SCENARIO, "--controller", "rule", "--source", "measurement",
+                "--secure", str(site_dir), "--listen", ep_ctl, log=tmp_path / "controller.log")
+    try:
+        hw = subprocess.run([sys.executable, str(ROOT / "examples" / "hil_adapter.py"), "--slots", "12",
+                             "--zenoh-config", str(SiteFiles(site_dir).zenoh_config("plant.b1.kolkata")),
+                             "--listen", ep_hw, "--connect", ep_ctl, "--summary", str(tmp_path / "hil.json")],
+                            capture_output=True, text=True, timeout=120)
+        assert hw.returncode == 0, hw.stderr
+    finally:
+        end(ctl)
+    summary = json.loads((tmp_path / "hil.json").read_text())
+    assert summary["commands"] == 12 and summary["fallback_slots"] == [] and summary["rejected"] == 0, summary
+    log = (tmp_path / "controller.log").read_text()
+    assert f"listen ['{ep_ctl}']" in log
