@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 
 __all__ = ["main", "build_parser", "cmd_simulate", "cmd_scenarios"]
@@ -160,6 +161,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+    if os.environ.get("RUST_LOG"):  # Zenoh's own log (e.g. refused TLS handshakes, ACL decisions at trace level)
+        import zenoh
+
+        zenoh.init_log_from_env_or("error")
     try:
         return int(args.func(args) or 0)
     except (ValueError, FileNotFoundError) as e:
