@@ -10,7 +10,9 @@ on its command (the applied airflows of slot k are in measurement k+1).
 - secure mode: forgers without a certificate, with a certificate of another CA under the controller's
   name, with the estimator's certificate and with another building's controller certificate command
   nothing (0 slots) while the run completes with the KPIs of ``cotwin simulate`` (as an open run does);
-- ``cotwin run --secure --router``: every process a client of a ``cotwin router``, end to end.
+- ``cotwin replay --secure`` of that recording reproduces its commands;
+- ``cotwin run --secure --router``: every process a client of a ``cotwin router``, end to end;
+- the example plant adapter in secure mode with the Zenoh configuration ``cotwin certs`` made for it.
 """
 
 from __future__ import annotations
@@ -133,7 +135,10 @@ def test_open_mode_control_a_forger_on_the_link_commands_the_plant(tmp_path, sim
     assert result["kpis"]["cost_rs"] != pytest.approx(simulated["cost_rs"], rel=1e-6)
 
 
-def test_secure_mode_forgers_without_the_controllers_certificate_command_nothing(tmp_path, site_dir, simulated):
+@pytest.fixture(scope="module")
+def secure_run(tmp_path_factory, site_dir):
+    """A secure run with four forgers on the link; (the run's result, the forgers)."""
+    tmp_path = tmp_path_factory.mktemp("forgers")
     files = SiteFiles(site_dir)
     rogue = make_certs(SITE, ["b1"], tmp_path / "rogue")["out"]  # the controller's name, another CA
     launcher_ep = loopback_endpoint(protocol="tls")
@@ -154,6 +159,11 @@ def test_secure_mode_forgers_without_the_controllers_certificate_command_nothing
     finally:
         for f in forgers:
             f.close()
+    return result, forgers
+
+
+def test_secure_mode_forgers_without_the_controllers_certificate_command_nothing(secure_run, simulated):
+    result, forgers = secure_run
     assert result["complete"], result.get("logs")
     b1 = result["buildings"]["b1"]
     assert b1["slots"] == 48 and b1["fallback_slots"] == []
@@ -169,6 +179,19 @@ def test_secure_mode_forgers_without_the_controllers_certificate_command_nothing
     assert heard["estimator's certificate"] == 49  # b1's estimator may read b1: it answered every slot, in vain
     assert heard["b2's controller"] == heard["no certificate"] == heard["another CA"] == 0, heard
     assert all(f.sent > 100 for f in forgers)
+
+
+def test_replay_in_secure_mode_reproduces_the_recorded_commands(secure_run, site_dir, tmp_path):
+    """cotwin replay --secure: the replay publishes as replay.kolkata, its controller and recorder as theirs."""
+    from bridge.replay import ReplayOptions, replay
+
+    result, _ = secure_run
+    out = replay(ReplayOptions(path=result["recording"], record=str(tmp_path / "replay.rrd"), controller="rule",
+                               estimator="none", secure=str(site_dir), log_dir=str(tmp_path / "logs")))
+    v = out["buildings"]["cotwin/kolkata/b1"]["versus_recorded"]
+    assert v["compared"] == 48 and v["equal"] == 48 and v["missing"] == [], v
+    assert out["exit_codes"] == {"controller-b1": 0, "recorder": 0}
+    assert obeyed_slots(tmp_path / "replay.rrd") == []
 
 
 def test_cotwin_run_secure_through_a_router_end_to_end(tmp_path, site_dir, simulated):
