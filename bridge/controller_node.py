@@ -102,10 +102,13 @@ def run_controller(*, site: str, building: str, controller: str = "rule", option
                         log.info("controller: slot 0 again: a new run, resetting %s", controller)
                         ctrl.reset(sc, seed)
                         filler = ReadingFiller(sc.n_zones, sc.comfort.setpoint_c, sc.initial.soc)
+                        first = pending.get(0)  # the new run's forecast (and estimate) of slot 0 came first
                         pending.clear()
+                        if first is not None:
+                            pending[0] = first
                         last_acted = -1
                         stats["resets"] += 1
-                    if msg.slot > last_acted:
+                    if msg.slot > last_acted or msg.slot == 0:  # slot 0 may begin a new run: kept until then
                         slot = pending.setdefault(msg.slot, _Slot())
                         if isinstance(msg, Measurement):
                             node.plant_done = bool(msg.final)
