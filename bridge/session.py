@@ -383,7 +383,12 @@ class NodeBase:
     def __enter__(self) -> NodeBase:
         conf = zenoh_config(self.listen, self.connect, self.mode, zenoh_file=self.zenoh_file, secure=self.secure,
                             role=self.role, site=self.site, building=self.building)
-        self.session = zenoh.open(conf)
+        try:
+            self.session = zenoh.open(conf)
+        except zenoh.ZError as e:  # e.g. a client whose router is not there, an endpoint already in use
+            raise ValueError(f"{self.role}: cannot open the Zenoh session (mode {conf.get_json('mode')}, listen "
+                             f"{conf.get_json('listen/endpoints')}, connect {conf.get_json('connect/endpoints')}): "
+                             f"{e}") from None
         if self.announce_on_enter:
             self.announce()
         self.peers = Liveliness(self.session, f"cotwin/{self.site}/*/alive/*", self._on_liveliness)

@@ -248,3 +248,37 @@ def test_the_acl_lets_each_identity_say_only_its_own_keys_and_hear_only_its_scop
     finally:
         sub.undeclare()
         hub.close()
+
+
+# ---------------------------------------------------------------------------------------------
+def _cli(*args, env=None):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    return subprocess.run([sys.executable, "-m", "bridge.cli", *args], capture_output=True, text=True, timeout=120,
+                          cwd=Path(__file__).resolve().parents[1], env={**os.environ, **(env or {})})
+
+
+def test_cotwin_certs_prints_what_it_made_and_refuses_bad_ids(tmp_path):
+    out = _cli("certs", "--site", "s9", "--buildings", "b1", "--out", str(tmp_path / "c"))
+    assert out.returncode == 0, out.stderr
+    assert "controller.b1.s9" in out.stdout and "issued, valid until" in out.stdout and "keep it offline" in out.stdout
+    again = _cli("certs", "--site", "s9", "--buildings", "b2", "--out", str(tmp_path / "c"), "--json")
+    made = json.loads(again.stdout)
+    assert made["ca"] == "kept" and "plant.b2.s9" in made["issued"] and "plant.b1.s9" in made["kept"]
+    bad = _cli("certs", "--site", "s.9", "--buildings", "b1", "--out", str(tmp_path / "d"))
+    assert bad.returncode == 2 and "site must not contain '.'" in bad.stderr, bad.stderr
+
+
+def test_a_process_opens_its_session_from_the_zenoh_file_given_or_named_by_zenoh_config(tmp_path):
+    """A real process takes the file's mode and endpoint: a client of a router that is not there cannot start,
+    and says so in one line (with the flag, and with ZENOH_CONFIG)."""
+    f = tmp_path / "client.json5"
+    f.write_text('// a client of a router that is not there\n{ mode: "client", connect: { endpoints: '
+                 '["tcp/127.0.0.1:9"] } }\n')
+    for args, env in (((["--zenoh-config", str(f)]), None), ([], {"ZENOH_CONFIG": str(f)})):
+        out = _cli("control", "--scenario", "kolkata-summer", *args, env=env)
+        assert out.returncode == 2, out.stderr
+        assert 'cannot open the Zenoh session (mode "client", listen [], connect ["tcp/127.0.0.1:9"])' in out.stderr
