@@ -34,11 +34,13 @@ The same ACL is installed in every process (peers filter what reaches them) and 
     DIR/<cn>/cert.pem          one identity's certificate ...
     DIR/<cn>/key.pem           ... its private key (0600): only on the machine that runs that process
     DIR/<cn>/zenoh.json5       a complete Zenoh configuration for that identity (absolute paths), for
-                               --zenoh-config, zenohd or an adapter written in another language
+                               --zenoh-config, zenohd or an adapter written in another language; its ACL
+                               is cut to the identities that have business with it (:func:`acl_for`)
 
-``--secure DIR`` builds the same configuration at start-up from the files found in DIR (so a folder can
-be copied to another machine), after checking that the identity's certificate is there, is signed by
-the site CA, carries the expected common name and has not expired.
+``--secure DIR`` builds the configuration at start-up from the files found in DIR (so a folder can be
+copied to another machine), with the whole of ``acl.json5`` (the site's list, which a site may edit),
+after checking that the identity's certificate is there, is signed by the site CA, carries the expected
+common name and has not expired.
 """
 
 from __future__ import annotations
@@ -54,7 +56,7 @@ from pathlib import Path
 from .keys import SITE_BUILDING, check_id
 
 __all__ = ["BUILDING_ROLES", "SITE_ROLES", "ROLES", "PROCESS_IDENTITY", "Identity", "common_name", "identity_for",
-           "site_identities", "access_control", "tls_settings", "secure_settings", "make_certs", "load_site",
+           "site_identities", "access_control", "acl_for", "tls_settings", "secure_settings", "make_certs", "load_site",
            "check_identity", "check_site", "SECURE_PROTOCOLS", "SiteFiles"]
 
 log = logging.getLogger("cotwin.security")
@@ -179,6 +181,16 @@ def access_control(site: str, buildings: list[str], identities: list[Identity] |
         subjects.append({"id": cn, "cert_common_names": [cn]})
         policies.append({"id": cn, "rules": mine, "subjects": [cn]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def acl_for(ident: Identity, site: str, buildings: list[str], identities: list[Identity]) -> dict:
+    """The ACL for one identity's own configuration file: the site's, cut to the identities that have business
+    with it (its building's and the site-wide ones; all of them for a site-wide identity). Whoever else
+    connects matches no subject and is denied by default, so the file stays the same size whatever the
+    number of buildings (the whole site's ACL in every file grows with the square of it)."""
+    if ident.role in SITE_ROLES:
+        return access_control(site, buildings, identities)
+    return access_control(site, buildings, [i for i in identities if i.building in (None, ident.building)])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -448,7 +460,8 @@ def make_certs(site: str, buildings: list[str], out: str | Path, *, days: int = 
                          "cotwin certs; every process and the router load it)\n" + json.dumps(acl, indent=2) + "\n")
     for ident in idents:
         conf = {"mode": "peer", "scouting": {"multicast": {"enabled": False}},
-                "listen": {"endpoints": []}, "connect": {"endpoints": []}, **_secure_section(files, ident.cn, acl)}
+                "listen": {"endpoints": []}, "connect": {"endpoints": []},
+                **_secure_section(files, ident.cn, acl_for(ident, site, all_buildings, idents))}
         head = (f"// Zenoh configuration of {ident.cn} (role {ident.role}) made by cotwin certs.\n"
                 "// Add this process's endpoints (tls/<host>:<port>) under listen and connect, or pass them on\n"
                 "// the cotwin command line (--listen/--connect/--mode); paths are absolute.\n")

@@ -62,6 +62,13 @@ def test_certs_are_one_per_identity_signed_by_the_site_ca(site_dir):
         assert conf["transport"]["link"]["tls"]["connect_certificate"] == str(files.cert(cn).resolve())
         assert conf["transport"]["link"]["tls"]["enable_mtls"] is True
         zenoh.Config.from_file(str(files.zenoh_config(cn)))  # Zenoh itself reads the generated file
+        subjects = {x["id"] for x in conf["access_control"]["subjects"]}
+        if cn.count(".") == 2:  # a building's identity: its building's and the site-wide ones, nobody else
+            b = cn.split(".")[1]
+            assert subjects == {f"plant.{b}.s1", f"estimator.{b}.s1", f"controller.{b}.s1", "recorder.s1",
+                                "replay.s1", "router.s1", "monitor.s1"}, (cn, subjects)
+        else:
+            assert subjects == set(ALL_CNS), (cn, subjects)
     site = json.loads(files.site_json.read_text())
     assert site["site"] == SITE and site["buildings"] == ["b1", "b2"]
 
