@@ -63,7 +63,7 @@ def _run_from(slots: list[int], first: int) -> range:
 
 
 # ---------------------------------------------------------------------------------------------
-def test_controller_paused_then_killed_the_twin_falls_back_and_hands_back(tmp_path):
+def test_controller_killed_then_paused_the_twin_falls_back_and_hands_back(tmp_path):
     ep_watch, ep_twin, ep_c1, ep_c2 = (loopback_endpoint() for _ in range(4))
     watch = Watch(ep_watch)
     procs = []
@@ -72,18 +72,20 @@ def test_controller_paused_then_killed_the_twin_falls_back_and_hands_back(tmp_pa
         procs.append(twin)
         first = _controller(tmp_path, ep_c1, [ep_twin, ep_watch], "controller1.log")
         procs.append(first)
-        watch.wait_slot(4)
-        stopped_at = watch.slot
-        pause(first, PAUSE_S)                      # alive (its token stays) but silent
-        resumed_at = watch.slot
-        watch.wait_slot(resumed_at + 4)
+        watch.wait_slot(3)
         first.send_signal(signal.SIGKILL)          # gone: the token vanishes with the link
         first.wait(10)
         killed_at = watch.slot
-        assert watch.wait_until(lambda: killed_at + 1 in watch.flagged_fallback() or
-                                killed_at + 2 in watch.flagged_fallback(), 10), "no fallback after the kill"
-        procs.append(_controller(tmp_path, ep_c2, [ep_twin, ep_watch], "controller2.log"))
-        twin.wait(90)
+        second = _controller(tmp_path, ep_c2, [ep_twin, ep_watch], "controller2.log")
+        procs.append(second)
+        assert watch.wait_until(lambda: any(k - 1 > killed_at and not m.fallback
+                                            for k, m in watch.measurements.items()), 60), \
+            f"the new controller did not take over (newest slot {watch.slot})"
+        watch.wait_slot(watch.slot + 2)
+        stopped_at = watch.slot
+        pause(second, PAUSE_S)                     # alive (its token stays) but silent
+        resumed_at = watch.slot
+        twin.wait(120)
         assert twin.returncode == 0, (tmp_path / "twin.log").read_text()[-3000:]
     finally:
         for p in procs:
@@ -93,46 +95,52 @@ def test_controller_paused_then_killed_the_twin_falls_back_and_hands_back(tmp_pa
     assert summary["complete"] and summary["slots"] == 48
     fb = summary["fallback_slots"]
     assert watch.flagged_fallback() == fb        # the measurements say so, slot by slot
-    # paused: every slot it was stopped through ran on the fallback, and control came back within a slot
-    assert set(range(stopped_at + 1 + LAG, resumed_at)) <= set(fb), (fb, stopped_at, resumed_at)
-    paused = range(stopped_at, resumed_at + 2)
     # killed: fallback in the slot it died in (or the next, if it had answered that one) until the new one
     first = min((k for k in fb if k >= killed_at), default=None)
     assert first is not None and killed_at <= first <= killed_at + 1 + LAG, (fb, killed_at)
     killed = _run_from(fb, first)
-    assert killed[-1] < 47, (fb, killed_at)                      # ... which took over before the end
-    assert len(_outside(fb, paused, killed)) <= STRAY, (fb, stopped_at, resumed_at, killed_at)
+    assert killed[-1] < stopped_at, (fb, killed_at, stopped_at)   # ... which took over
+    # paused: every slot it was stopped through ran on the fallback, and control came back within a slot
+    assert set(range(stopped_at + 1 + LAG, resumed_at)) <= set(fb), (fb, stopped_at, resumed_at)
+    paused = range(stopped_at, resumed_at + 2)
+    assert len(_outside(fb, killed, paused)) <= STRAY, (fb, killed_at, stopped_at, resumed_at)
     log = (tmp_path / "twin.log").read_text()
-    assert "no valid command in time (controller alive)" in log  # the pause: it waited the slot out
     assert "no valid command in time (controller gone)" in log   # the kill: it knew at once
+    assert "no valid command in time (controller alive)" in log  # the pause: it waited the slot out
     assert log.count("commands are back") >= 2
 
 
-def test_estimator_paused_then_killed_the_controller_uses_the_measurements_meanwhile(tmp_path):
+def test_estimator_killed_then_paused_the_controller_uses_the_measurements_meanwhile(tmp_path):
     ep_watch, ep_twin, ep_e1, ep_e2, ep_c = (loopback_endpoint() for _ in range(5))
     watch = Watch(ep_watch)
     procs = []
     estimator_args = ["estimate", "--scenario", SCENARIO, "--estimator", "kalman", "--connect", ep_twin,
-                      "--connect", ep_watch]
+                      "--connect", ep_watch, "--connect", ep_c]
     try:
         twin = _twin(tmp_path, ep_twin, [ep_watch], wait_for="controller,estimator", timeout="1.0")
         procs.append(twin)
         est = spawn(*estimator_args, "--listen", ep_e1, log=tmp_path / "estimator1.log")
         procs.append(est)
-        ctl = _controller(tmp_path, ep_c, [ep_twin, ep_watch, ep_e1, ep_e2], "controller.log", source="estimate",
+        ctl = _controller(tmp_path, ep_c, [ep_twin, ep_watch], "controller.log", source="estimate",
                           extra=("--scenario", SCENARIO, "--estimate-wait", "0.15"))
         procs.append(ctl)
-        watch.wait_slot(4)
-        stopped_at = watch.slot
-        pause(est, PAUSE_S)
-        resumed_at = watch.slot
-        watch.wait_slot(resumed_at + 4)
+        watch.wait_slot(3)
         est.send_signal(signal.SIGKILL)
         est.wait(10)
         killed_at = watch.slot
-        restarted_at = watch.wait_slot(killed_at + 2)
-        procs.append(spawn(*estimator_args, "--listen", ep_e2, log=tmp_path / "estimator2.log"))
-        twin.wait(90)
+        est2 = spawn(*estimator_args, "--listen", ep_e2, log=tmp_path / "estimator2.log")
+        procs.append(est2)
+        restarted_at = watch.slot
+
+        def estimates_again():
+            return any(k > killed_at + 1 and c[0].source == "estimate" for k, c in watch.commands.items())
+
+        assert watch.wait_until(estimates_again, 60), f"no estimates from the new estimator (slot {watch.slot})"
+        watch.wait_slot(watch.slot + 2)
+        stopped_at = watch.slot
+        pause(est2, PAUSE_S)
+        resumed_at = watch.slot
+        twin.wait(120)
         assert twin.returncode == 0, (tmp_path / "twin.log").read_text()[-3000:]
     finally:
         for p in procs:
@@ -143,17 +151,16 @@ def test_estimator_paused_then_killed_the_controller_uses_the_measurements_meanw
     missing = sorted(set(range(48)) - set(source))  # a slot the controller skipped (it acts on the newest)
     assert summary["complete"] and len(missing) <= STRAY, missing
     on_meas = sorted(k for k, v in source.items() if v == "measurement")
+    # killed: from the measurement at once, until the new estimator is up; then from its estimates
+    first = min((k for k in on_meas if k >= killed_at), default=None)
+    assert first is not None and killed_at <= first <= killed_at + 1 + LAG and \
+        set(range(first, restarted_at + 1)) <= set(on_meas), (on_meas, killed_at, restarted_at)
+    killed = _run_from(on_meas, first)
+    assert killed[-1] < stopped_at, (on_meas, killed, stopped_at)
     # paused: the slots it was stopped through were commanded from the measurement, then estimates again
     assert set(range(stopped_at + 1 + LAG, resumed_at)) <= set(on_meas), (on_meas, stopped_at, resumed_at)
     paused = range(stopped_at, resumed_at + 2)
-    # killed: from the measurement at once, until a new estimator is up; then from its estimates
-    first = min((k for k in on_meas if k >= killed_at), default=None)
-    assert first is not None and killed_at <= first <= killed_at + 1 + LAG and \
-        set(range(first, restarted_at + 1)) <= set(on_meas), \
-        (on_meas, killed_at, restarted_at)
-    killed = _run_from(on_meas, first)
-    assert killed[-1] < 45, (on_meas, killed)                      # estimates again well before the end
-    assert len(_outside(on_meas + missing, paused, killed)) <= STRAY, (on_meas, missing, stopped_at, killed_at)
+    assert len(_outside(on_meas + missing, killed, paused)) <= STRAY, (on_meas, missing, killed_at, stopped_at)
     # the plant never went without a command because of the estimator
     fb = summary["fallback_slots"]
     assert not [k for k in fb if k in paused or k in killed] and len(fb) <= STRAY, fb
