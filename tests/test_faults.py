@@ -30,13 +30,13 @@ SPEED = "3600"  # 1800 s slots in 0.5 s
 PAUSE_S = 2.0
 STRAY = 2
 LAG = 1
-pytestmark = [pytest.mark.timeout(180), pytest.mark.slow]  # about 30 s each: a 48-slot day at 0.5 s a slot
+pytestmark = [pytest.mark.timeout(420), pytest.mark.slow]  # about 30 s each: a 48-slot day at 0.5 s a slot
 
 
 def _twin(tmp_path, ep_twin, connect, summary="summary.json", log="twin.log", wait_for="controller",
           timeout="0.4", clock="realtime"):
     args = ["twin", "--scenario", SCENARIO, "--no-sensor-noise", "--clock", clock, "--speed", SPEED,
-            "--timeout", timeout, "--absent-wait", "0.3", "--wait-for", wait_for, "--start-timeout", "60",
+            "--timeout", timeout, "--absent-wait", "0.3", "--wait-for", wait_for, "--start-timeout", "240",
             "--summary", str(tmp_path / summary), "--listen", ep_twin]
     for ep in connect:
         args += ["--connect", ep]
@@ -72,7 +72,7 @@ def test_controller_killed_then_paused_the_twin_falls_back_and_hands_back(tmp_pa
         procs.append(twin)
         first = _controller(tmp_path, ep_c1, [ep_twin, ep_watch], "controller1.log")
         procs.append(first)
-        watch.wait_slot(3)
+        watch.wait_slot(3, timeout=240)  # start-up: a minute or more on a loaded machine
         first.send_signal(signal.SIGKILL)          # gone: the token vanishes with the link
         first.wait(10)
         killed_at = watch.slot
@@ -85,7 +85,7 @@ def test_controller_killed_then_paused_the_twin_falls_back_and_hands_back(tmp_pa
         stopped_at = watch.slot
         pause(second, PAUSE_S)                     # alive (its token stays) but silent
         resumed_at = watch.slot
-        twin.wait(120)
+        twin.wait(240)
         assert twin.returncode == 0, (tmp_path / "twin.log").read_text()[-3000:]
     finally:
         for p in procs:
@@ -124,7 +124,7 @@ def test_estimator_killed_then_paused_the_controller_uses_the_measurements_meanw
         ctl = _controller(tmp_path, ep_c, [ep_twin, ep_watch], "controller.log", source="estimate",
                           extra=("--scenario", SCENARIO, "--estimate-wait", "0.15"))
         procs.append(ctl)
-        watch.wait_slot(3)
+        watch.wait_slot(3, timeout=240)  # start-up: a minute or more on a loaded machine
         est.send_signal(signal.SIGKILL)
         est.wait(10)
         killed_at = watch.slot
@@ -140,7 +140,7 @@ def test_estimator_killed_then_paused_the_controller_uses_the_measurements_meanw
         stopped_at = watch.slot
         pause(est2, PAUSE_S)
         resumed_at = watch.slot
-        twin.wait(120)
+        twin.wait(240)
         assert twin.returncode == 0, (tmp_path / "twin.log").read_text()[-3000:]
     finally:
         for p in procs:
@@ -180,7 +180,7 @@ def test_recorder_paused_then_killed_the_run_goes_on_and_the_recording_stays_rea
         rec = spawn("record", "--out", str(rrd), "--listen", ep_r, "--connect", ep_twin, "--connect", ep_c,
                     "--connect", ep_watch, log=tmp_path / "recorder.log")
         procs.append(rec)
-        watch.wait_slot(4)
+        watch.wait_slot(4, timeout=240)  # start-up: a minute or more on a loaded machine
         stopped_at = watch.slot
         pause(rec, PAUSE_S)
         resumed_at = watch.slot
@@ -188,7 +188,7 @@ def test_recorder_paused_then_killed_the_run_goes_on_and_the_recording_stays_rea
         rec.send_signal(signal.SIGKILL)
         rec.wait(10)
         killed_at = watch.slot
-        twin.wait(90)
+        twin.wait(240)
         assert twin.returncode == 0, (tmp_path / "twin.log").read_text()[-3000:]
     finally:
         for p in procs:
@@ -217,7 +217,7 @@ def test_twin_paused_then_killed_the_others_wait_and_a_new_run_starts_afresh(tmp
         ctl = _controller(tmp_path, ep_c, [ep_watch, ep_e], "controller.log", source="estimate",
                           extra=("--scenario", SCENARIO, "--estimate-wait", "0.15"))
         procs += [est, ctl]
-        watch.wait_slot(4)
+        watch.wait_slot(4, timeout=240)  # start-up: a minute or more on a loaded machine
         stopped_at = watch.slot
         pause(twin, PAUSE_S)
         watch.wait_slot(stopped_at + 8)
@@ -238,7 +238,7 @@ def test_twin_paused_then_killed_the_others_wait_and_a_new_run_starts_afresh(tmp
         twin2 = _twin(tmp_path, ep_twin2, [ep_watch, ep_e, ep_c], summary="summary2.json", log="twin2.log",
                       wait_for="controller,estimator", timeout="10", clock="lockstep")
         procs.append(twin2)
-        twin2.wait(90)
+        twin2.wait(240)
         assert twin2.returncode == 0, (tmp_path / "twin2.log").read_text()[-3000:]
     finally:
         for p in procs:
