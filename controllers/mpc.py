@@ -10,7 +10,12 @@ is given (by default the plant's own; a scenario can tell the controllers a diff
 - Zones (``twin.zones.cooling_input_form``): the zone cooling power Q_i = c_p mdot_i (T_i - T_c) [kW] is
   the decision instead of the airflow, which makes the network linear; it is discretised exactly for Q
   held over each interval, T+ = Phi0 T + B0 (ua T_out + G + d - Q).
-- HVAC (``twin.hvac``): the chiller ((1 - f) sum Q + f c_p M (T_out - T_c)) / COP is linear; the airflow
+- HVAC (``twin.hvac``): the chiller ((1 - f) sum Q + f c_p M (T_out - T_c) + latent) / COP is linear, with
+  the outdoor air share f = max(f0, V / M_ref) (the forecast ventilation V over the reference airflow) and
+  the latent coil load (``twin.moisture``) sum_i mdot_i beta_i linear in the zone airflows, beta_i =
+  h_fg ((1 - f) W_i + f W_out - W_sat(T_c)) at the zones' humidity now (the observation's, held over the
+  horizon) and the forecast outdoor humidity, 0 in the intervals where the coil is dry at the reference;
+  the airflow
   bounds c_p mdot_min (T_avg - T_c) <= Q <= c_p mdot_max (T_avg - T_c) are linear in (Q, T). The fan
   k_f M^2 with M = sum_i Q_i / (c_p (T_avg,i - T_c)) is what remains nonlinear: the fast solver
   linearises M in (Q, T_avg) at a reference plan, takes the fan's tangent at the reference airflow in the
@@ -60,6 +65,7 @@ from twin import battery as bat
 from twin import diesel as dgen
 from twin import grid as grd
 from twin import hvac as hv
+from twin import moisture as moist
 from twin import zones
 from twin.forecast import Forecast
 from twin.interface import Observation, Setpoints
@@ -172,12 +178,14 @@ class _Problem:
         # parameters: prices, the reference plan for the convex form, weights
         pp = {"price": sym("price", K), "sell": sym("sell", K), "tref": sym("tref", n * K), "mref": sym("mref", K),
               "eprice": sym("eprice", K),
-              "qref": sym("qref", n * K), "tout": sym("tout", K), "wE": sym("wE"), "wc": sym("wc"),
+              "qref": sym("qref", n * K), "tout": sym("tout", K), "oashare": sym("oashare", K),
+              "latcoef": sym("latcoef", n * K), "wE": sym("wE"), "wc": sym("wc"),
               "eterm": sym("eterm"), "tset": sym("tset")}
         self.pnames = list(pp)
         pvec = ca.vertcat(*pp.values())
         tref = ca.reshape(pp["tref"], n, K)
         qref = ca.reshape(pp["qref"], n, K)
+        latcoef = ca.reshape(pp["latcoef"], n, K)
 
         T, Q = v["T"], v["Q"]
         g, self.gnames = [], []
@@ -193,10 +201,11 @@ class _Problem:
         add("lo", T[:, 1:] + v["slo"])
         tav = 0.5 * (T[:, :K] + T[:, 1:])
         flow_lo, flow_hi = ca.DM(hvp.flow_lo), ca.DM(hvp.flow_hi)
-        fan, chil, mks = [], [], []
+        fan, chil, mks, lat = [], [], [], []
         if exact:
             md = v["mdot"]
             add("qdef", Q - hv.zone_cooling_kw(tav, md, hvp))
+            zone_flows = [md[:, k] for k in range(K)]
             mks = [ca.sum1(md[:, k]) for k in range(K)]
             fan = [hv.fan_power_kw(mk, hvp) for mk in mks]
         else:
@@ -204,15 +213,17 @@ class _Problem:
             if np.any(hvp.flow_lo > 0):  # else Q >= 0 is a plain bound
                 add("qlo", ca.horzcat(*[Q[:, k] - hv.zone_cooling_kw(tav[:, k], flow_lo, hvp) for k in range(K)]))
             add("qhi", ca.horzcat(*[Q[:, k] - hv.zone_cooling_kw(tav[:, k], flow_hi, hvp) for k in range(K)]))
-            mks = [ca.sum1(hv.airflow_linearised_kg_s(Q[:, k], tav[:, k], qref[:, k], tref[:, k], hvp))
-                   for k in range(K)]
+            zone_flows = [hv.airflow_linearised_kg_s(Q[:, k], tav[:, k], qref[:, k], tref[:, k], hvp)
+                          for k in range(K)]
+            mks = [ca.sum1(zf) for zf in zone_flows]
             fan = [hv.fan_power_tangent_kw(mks[k], pp["mref"][k], hvp) for k in range(K)]
         for k in range(K):
-            coil = hv.coil_load_kw(ca.sum1(Q[:, k]), mks[k], pp["tout"][k], hvp)
-            chil.append(hv.chiller_power_linear_kw(coil, hvp))
-        fan, chil = ca.vertcat(*fan), ca.vertcat(*chil)
+            coil = hv.coil_load_kw(ca.sum1(Q[:, k]), mks[k], pp["tout"][k], hvp, pp["oashare"][k])
+            lat.append(ca.sum1(moist.latent_coil_load_kw(zone_flows[k], latcoef[:, k])))
+            chil.append(hv.chiller_power_linear_kw(coil, hvp, lat[k]))
+        fan, chil, lat = ca.vertcat(*fan), ca.vertcat(*chil), ca.vertcat(*lat)
         hvac = fan + chil
-        self._hvac_fn = ca.Function("hvac", [x, pvec], [fan, chil])
+        self._hvac_fn = ca.Function("hvac", [x, pvec], [fan, chil, lat])
 
         hk_dm = ca.DM(hk)
         cost = 0
@@ -305,7 +316,7 @@ class _Problem:
         and grid availability within each interval."""
         out = dict(data)
         st = self.starts
-        for key in ("tout", "gains", "pv", "non_hvac", "price", "sell"):
+        for key in ("tout", "gains", "pv", "non_hvac", "price", "sell", "wout", "vent", "latent"):
             if key in data:
                 out[key] = np.add.reduceat(np.asarray(data[key], float), st[:-1], axis=0) / (
                     self.steps[:, None] if np.ndim(data[key]) == 2 else self.steps)
@@ -428,11 +439,52 @@ class _Problem:
         # the marginal kWh: bought from the grid, or (islanded) made by the generator
         islanded = np.asarray(data.get("grid", np.ones(self.K)), float) < 0.5
         eprice = np.where(islanded, np.maximum(price, dgen.marginal_fuel_cost_rs_per_kwh(self.params.diesel)), price)
+        share, beta = self.air_parameters(data, tref, mref, qref)
         vals = {"price": price, "sell": data.get("sell", np.zeros(self.K)), "eprice": eprice,
                 "tref": tref.reshape(-1, order="F"), "mref": mref, "qref": qref.reshape(-1, order="F"),
-                "tout": data["tout"], "wE": data.get("w_e", 0.5), "wc": data.get("w_c", 0.5),
+                "tout": data["tout"], "oashare": share, "latcoef": beta.reshape(-1, order="F"),
+                "wE": data.get("w_e", 0.5), "wc": data.get("w_c", 0.5),
                 "eterm": data.get("eterm", 0.0), "tset": data.get("tset", 24.0)}
         return np.concatenate([np.atleast_1d(np.asarray(vals[k], float)).reshape(-1) for k in self.pnames])
+
+    def air_parameters(self, data: dict, tref: np.ndarray, mref: np.ndarray, qref: np.ndarray | None):
+        """Per interval: the outdoor air share f = max(f0, V / M_ref) (K,) and the latent coefficients beta
+        (n, K) of ``twin.moisture.latent_coil_coefficients_kj_kg``.
+
+        The zones' humidity of each interval is the mean the moisture model's exact step
+        (``twin.moisture.zone_moisture_step``) gives along the reference plan: from the zones' humidity now
+        (``data["w0"]``), at the reference airflows, with the forecast outdoor humidity, ventilation and
+        occupants' moisture. The latent load sum_i mdot_i beta_i is then exact at the reference airflows and
+        linear around them (it leaves out that more air dries a zone further, within minutes). beta is 0 where
+        the coil is dry along the reference, and everywhere for a model without moisture or data without zone
+        humidity. At a cold start (no reference cooling) the reference airflow M_ref is spread over the zones
+        in proportion to their maximum airflows."""
+        K, n = self.K, self.n
+        hvp, mo = self.params.hvac, self.params.moisture
+        vent = np.asarray(data.get("vent", np.zeros(K)), float)
+        mref = np.asarray(mref, float)
+        share = hv.outdoor_air_share(mref, vent, hvp)
+        if mo is None or data.get("w0") is None:
+            return share, np.zeros((n, K))
+        wout = np.asarray(data["wout"], float)
+        gain = moist.moisture_gain_kg_s(np.asarray(data.get("latent", np.zeros((K, n))), float), mo)
+        qref = np.zeros((n, K)) if qref is None else np.asarray(qref, float)
+        flows = np.maximum(hv.airflow_kg_s(qref, np.asarray(tref, float), hvp), 0.0)  # (n, K)
+        spread = mref[None, :] * hvp.flow_hi[:, None] / hvp.flow_hi.sum()
+        flows = np.where(flows.sum(axis=0) > 0, flows, spread)
+        beta = np.zeros((n, K))
+        w = np.asarray(data["w0"], float)[None, :]
+        for k in range(K):
+            w, _, wet, w_mean = moist.zone_moisture_step(w, flows[:, k][None], wout[k:k + 1], gain[k][None],
+                                                         share[k:k + 1], self.params.building, hvp, mo,
+                                                         float(self.steps[k] * self.params.slot_s))
+            if wet[0]:
+                beta[:, k] = moist.latent_coil_coefficients_kj_kg(w_mean, wout[k:k + 1], share[k:k + 1], hvp, mo)[0]
+        return share, beta
+
+    def hvac_kw(self, x: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(fan, chiller, latent coil load) of a plan in each interval, by the model of the last solve. [kW]"""
+        return tuple(np.asarray(v).reshape(-1) for v in self._hvac_fn(self.pack(x), self.last_p))
 
     def solve(self, data: dict, tref: np.ndarray, mref: np.ndarray, qref: np.ndarray | None = None,
               x0: np.ndarray | None = None) -> QpResult:
@@ -463,6 +515,7 @@ class _Problem:
         lbx, ubx = self._x_bounds(data, on_fixed)
         lbg, ubg = self._g_bounds(data)
         pv = self.param_vector(data, tref, mref, qref)
+        self.last_p = pv
         if x0 is None:
             x0 = self.x_prev if self.x_prev is not None else np.zeros(self.nx)
         x0 = np.clip(x0, np.where(np.isfinite(lbx), lbx, -1e6), np.where(np.isfinite(ubx), ubx, 1e6))
@@ -517,6 +570,7 @@ class _MpcBase(Controller):
         self.d_hat = np.zeros(self.model.n_zones)
         self.t_pred: np.ndarray | None = None
         self.fallbacks = 0
+        self._warned_humidity = False
         self.fallback_rule = RuleBasedController()
         self.fallback_rule.reset(scenario, seed)
 
@@ -550,7 +604,29 @@ class _MpcBase(Controller):
             "tset": self.scenario.comfort.setpoint_c,
             # the value of a kWh left in store at the end: delivered at the horizon's lower-quartile price
             "eterm": float(bat.deliverable_kwh(1.0, p.battery)) * float(np.quantile(fc.price_rs_per_kwh[:H], 0.25)),
+            **self._air_data(obs, fc, H),
         }
+
+    def _air_data(self, obs: Observation, fc: Forecast, H: int) -> dict:
+        """The zones' humidity now, the forecast outdoor humidity and ventilation: what the latent load and
+        the outdoor air share are built from (``_Problem.air_parameters``)."""
+        mo = self.model.moisture
+        vent = np.zeros(H) if fc.ventilation_kg_s is None else np.asarray(fc.ventilation_kg_s[:H], float)
+        if mo is None:
+            return {"vent": vent}
+        t = np.asarray(obs.zone_temperature_c, float)
+        w0 = (moist.default_zone_humidity_kg_kg(t, mo) if obs.zone_humidity_kg_kg is None
+              else np.asarray(obs.zone_humidity_kg_kg, float))
+        if fc.outdoor_humidity_kg_kg is None:
+            if not self._warned_humidity:
+                log.warning("%s: the forecast has no outdoor humidity; the latent load leaves outdoor air out",
+                            self.name)
+                self._warned_humidity = True
+            wout = np.full(H, float(w0.mean()))
+        else:
+            wout = np.asarray(fc.outdoor_humidity_kg_kg[:H], float)
+        latent = np.zeros((H, len(t))) if fc.latent_gains_kw is None else np.asarray(fc.latent_gains_kw[:H], float)
+        return {"w0": w0, "wout": wout, "vent": vent, "latent": latent}
 
     def _reference(self, data: dict, H: int):
         """Per-slot T_ref (n, H), M_ref (H,), Q_ref (n, H): the previous plan shifted by one slot, else a
@@ -683,7 +759,9 @@ class IntegratedMpc(_MpcBase):
         dg = float(x["u"][0])
         self.diagnostics = self._diag(res, it)
         # the model's prediction for this slot (the first interval is one slot): fuel and generator output
+        _, chil, lat = self.problem.hvac_kw(x)
         self.diagnostics.update(fuel_pred_l=float(self.problem.fuel_l(x)[0]), dg_pred_kw=float(x["g"][0]),
+                                chiller_pred_kw=float(chil[0]), coil_latent_pred_kw=float(lat[0]),
                                 dg_on=float(x["on"][0]))
         return Setpoints(flow, battery, dg)
 
@@ -801,12 +879,14 @@ class Oracle(IntegratedMpc):
 
     The plan is solved once over the run (to convergence of the convex iterations) and re-solved every
     ``resolve_every`` slots over the remaining run, so the small mismatch between the MPC's slot model
-    and the plant's sub-step physics does not accumulate.
+    and the plant's sub-step physics does not accumulate. Every 2 slots: with the latent load, whose
+    linearisation follows the reference plan's zone humidity, plans kept for 8 slots cost 1.7 % more than
+    the MPC on two summer test days (936.6 against 921.0 Rs), re-solved every 2 slots 0.3 % less (918.2).
     """
 
     name = "oracle"
 
-    def __init__(self, resolve_every: int = 8, **kw):
+    def __init__(self, resolve_every: int = 2, **kw):
         kw.setdefault("scp_max_iter", 6)
         kw.setdefault("scp_tol", 0.01)
         kw["observer_gain"] = 0.0  # it knows the realised gains: no disturbance to estimate
@@ -852,4 +932,5 @@ class Oracle(IntegratedMpc):
 def _with_realised_gains(fc: Forecast, world) -> Forecast:
     """The perfect forecast with the realised internal gains and non-HVAC load (the truth)."""
     truth = world.horizon(fc.date, fc.slot, fc.horizon)
-    return dataclasses.replace(fc, internal_gains_kw=truth["internal_gains_kw"], non_hvac_kw=truth["non_hvac_kw"])
+    return dataclasses.replace(fc, internal_gains_kw=truth["internal_gains_kw"], non_hvac_kw=truth["non_hvac_kw"],
+                               latent_gains_kw=truth["latent_gains_kw"])

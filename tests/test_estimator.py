@@ -107,8 +107,11 @@ def test_slot_model_predicts_the_plant(noisy, soc, battery_kw):
     t0, d = rng.uniform(23, 28, n), rng.normal(0, 0.8, n)
     flow, gains = rng.uniform(0.1, 0.9, n) * p.hvac.flow_hi, rng.uniform(0.2, 1.5, n)
     s = p.substeps
+    # humid outdoor air, ventilation and occupants' moisture: a latent load the zone temperatures never see
     inputs = SlotInputs(np.full((1, s), 32.0), np.tile(gains + d, (1, s, 1)), np.full((1, s), 5.0),
-                        np.zeros((1, s)), np.full(1, 5.0), np.full(1, 1.5), np.ones(1, bool))
+                        np.zeros((1, s)), np.full(1, 5.0), np.full(1, 1.5), np.ones(1, bool),
+                        outdoor_humidity_kg_kg=np.full((1, s), 0.021), latent_gains_kw=np.full((1, s, n), 0.2),
+                        ventilation_kg_s=np.full((1, s), 0.18))
     nxt, res = step_slot(p, PlantState(t0[None], np.array([soc]), np.zeros(1)),
                          Command(flow[None], np.array([battery_kw]), np.zeros(1)), inputs)
     f, u = slot_model(p, res.flow_kg_s[0], 32.0, gains, float(res.battery_kw[0]))

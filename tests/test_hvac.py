@@ -14,6 +14,8 @@ from twin.hvac import (
     fan_power_kw,
     fan_power_tangent_kw,
     hvac_power_kw,
+    outdoor_air_share,
+    ventilation_kg_s,
     zone_cooling_kw,
 )
 
@@ -22,9 +24,9 @@ FLOW = np.array([[0.2, 0.2, 0, 0, 0, 0, 0]])
 
 
 def test_hvac_power_hand_computed(params):
-    h = params.hvac  # k_f 0.30 kW/(kg/s)^2, c_p 1.006 kJ/(kg K), COP 4, T_c 12 C, no outdoor air
+    h = params.hvac  # k_f 0.55 kW/(kg/s)^2, c_p 1.006 kJ/(kg K), COP 4, T_c 12 C, no fixed outdoor air share
     fan, chiller = hvac_power_kw(T, FLOW, np.array([35.0]), h)
-    assert_allclose(fan, [0.30 * 0.4**2], rtol=1e-12)
+    assert_allclose(fan, [0.55 * 0.4**2], rtol=1e-12)
     # return air 25 C (flow-weighted), coil load 1.006 * 0.4 * 13 = 5.2312 kW
     assert_allclose(chiller, [5.2312 / 4.0], rtol=1e-12)
     h2 = dataclasses.replace(h, outdoor_air_fraction=0.2)  # mixed air 0.8 * 25 + 0.2 * 35 = 27 C
@@ -32,6 +34,22 @@ def test_hvac_power_hand_computed(params):
     # a coil never heats: outdoor air colder than the coil, no return air to cool
     h3 = dataclasses.replace(h, outdoor_air_fraction=1.0)
     assert hvac_power_kw(T, FLOW, np.array([5.0]), h3)[1][0] == 0.0
+    # ventilation: 0.1 kg/s of outdoor air in 0.4 kg/s of supply, mixed air 0.75 * 25 + 0.25 * 35 = 27.5 C;
+    # the latent coil load adds to the sensible one in the chiller
+    assert_allclose(hvac_power_kw(T, FLOW, np.array([35.0]), h, 0.1, 2.0)[1], [(1.006 * 0.4 * 15.5 + 2.0) / 4.0],
+                    rtol=1e-12)
+    # a ventilation need above the supply makes it all outdoor air; the fixed share f0 is a floor
+    assert_allclose(outdoor_air_share(np.array([0.4, 0.4, 0.0]), np.array([0.1, 0.6, 0.1]), h), [0.25, 1.0, 0.0])
+    assert_allclose(outdoor_air_share(0.4, 0.02, dataclasses.replace(h, outdoor_air_fraction=0.2)), 0.2)
+
+
+def test_ventilation_is_ashrae_62_1_office_rate(params):
+    """2.5 L/s per person and 0.3 L/s per m2 (ASHRAE 62.1, office space) at 1.2 kg/m3: 28 people on
+    277.3 m2 fully occupied need 70 + 83.2 L/s; the area part goes with the occupied share."""
+    h = params.hvac
+    assert_allclose(ventilation_kg_s(28.0, 277.3, 1.0, h), (70.0 + 83.19) * 1.2e-3, rtol=1e-12)
+    assert_allclose(ventilation_kg_s(np.array([0.0, 14.0]), 277.3, np.array([0.0, 0.5]), h),
+                    [0.0, (35.0 + 41.595) * 1.2e-3], rtol=1e-12)
 
 
 def test_zone_cooling_and_its_airflow_are_inverse(params):
@@ -62,6 +80,6 @@ def test_linearised_airflow_and_fan_tangent_are_first_order_exact(params):
         errs.append(np.abs(airflow_linearised_kg_s(q, t, q_ref, t_ref, h) - airflow_kg_s(q, t, h)).max())
     assert errs[1] < errs[0] / 3.5  # halving the step quarters the error
     m, m_ref = 2.3, 1.7
-    assert_allclose(fan_power_kw(m, h) - fan_power_tangent_kw(m, m_ref, h), 0.30 * 0.6**2, rtol=1e-12)
+    assert_allclose(fan_power_kw(m, h) - fan_power_tangent_kw(m, m_ref, h), 0.55 * 0.6**2, rtol=1e-12)
 
 

@@ -109,7 +109,9 @@ def test_tdis_converges_with_the_plant_substep(summer):
     """BOPTEST's tdis is the integral over the plant's continuous trajectory. The plant integrates the band
     violation over each 5-minute sub-step of its exact solution; the same commands and inputs stepped at
     2.5 minutes (inputs held over each pair: the same continuous solution, sampled twice as finely) change
-    tdis by less than 0.5 %, while the once-a-slot trapezoid of v0.1 was off by more than 10 %."""
+    tdis by less than 0.5 %, while the once-a-slot trapezoid of v0.1 was off by more than 3 % (4 % for the
+    rule's morning pull-down, a factor 2 for an MPC that grazes the band edge). The MPC is given a low
+    comfort weight (2 Rs/(K h)) so that its day has discomfort to integrate."""
     import dataclasses
 
     from controllers.registry import make_controller
@@ -119,14 +121,15 @@ def test_tdis_converges_with_the_plant_substep(summer):
 
     world = World(summer)
     fine = dataclasses.replace(summer.params, substep_s=150)
-    for name in ("rule", "mpc"):
-        traj = simulate(summer, make_controller(name), days=1)
+    for name, options in (("rule", {}), ("mpc", {"comfort_weight_rs_per_kh": 2.0})):
+        traj = simulate(summer, make_controller(name, **options), days=1)
         c = traj.columns
         state = PlantState(traj.zones("zone_temperature_start_c")[:1], c["soc_start"][:1], np.zeros(1))
         tdis_fine = 0.0
         for k in range(len(traj)):
             inp = world.slot_inputs([summer.test_days[0]], [k])
-            for f in ("outdoor_c", "gains_kw", "non_hvac_kw", "pv_available_kw"):
+            for f in ("outdoor_c", "gains_kw", "non_hvac_kw", "pv_available_kw", "outdoor_humidity_kg_kg",
+                      "latent_gains_kw", "ventilation_kg_s"):
                 setattr(inp, f, np.repeat(getattr(inp, f), 2, axis=1))
             cmd = Command(traj.zones("flow_command_kg_s")[k:k + 1], c["battery_command_kw"][k:k + 1],
                           c["dg_command_kw"][k:k + 1])
@@ -139,4 +142,4 @@ def test_tdis_converges_with_the_plant_substep(summer):
                                              c["comfort_upper_c"][:, None])
                             + band_violation_k(traj.zones("zone_temperature_c"), c["comfort_lower_c"][:, None],
                                                c["comfort_upper_c"][:, None])) * 0.5).sum()
-        assert abs(trapezoid / tdis - 1.0) > 0.1, (name, trapezoid, tdis)
+        assert abs(trapezoid / tdis - 1.0) > 0.03, (name, trapezoid, tdis)

@@ -80,13 +80,20 @@ def test_convex_instance_matches_cvxpy(summer):
             "tout": truth["outdoor_c"], "gains": truth["solar_gains_kw"] + truth["internal_gains_nominal_kw"],
             "pv": truth["pv_kw"], "non_hvac": truth["non_hvac_nominal_kw"] + 6.0, "price": truth["price_rs_per_kwh"],
             "sell": truth["sell_price_rs_per_kwh"], "grid": grid,
-            "lower": np.full(H, 21.0), "upper": np.full(H, 24.5), "eterm": 3.0, "tset": 24.0}
+            "lower": np.full(H, 21.0), "upper": np.full(H, 24.5), "eterm": 3.0, "tset": 24.0,
+            # humid outdoor air, ventilation, occupants' moisture: outdoor air share and latent load
+            "w0": rng.uniform(0.009, 0.012, n), "wout": np.full(H, 0.020), "vent": np.full(H, 0.18),
+            "latent": np.full((H, n), 0.15)}
     tref = rng.uniform(23, 26, (n, H))
     mref = rng.uniform(0.5, 2.0, H)
     qref = rng.uniform(0.5, 3.0, (n, H))
     prob = _Problem(p, H, integrated=True, solver="piqp", steps=[1] * H)
     res = prob._solve_once(data, tref, mref, qref, None, on)
     assert res.ok, res.status
+    # the outdoor air share is the ventilation over the reference airflow; the coil is wet (humid air)
+    share, latent_beta = prob.air_parameters(data, tref, mref, qref)
+    assert_allclose(share, 0.18 / mref, rtol=1e-12)
+    assert np.all(latent_beta > 0)
 
     # the zone model from the continuous network, discretised with scipy for Q held over 30 minutes
     dt_s, dth = 1800.0, 0.5
@@ -96,7 +103,8 @@ def test_convex_instance_matches_cvxpy(summer):
     ex = scipy.linalg.expm(big)
     phi, bq = ex[:n, :n], ex[:n, n:]
     ua = bld.ua_exterior_kw_k
-    cpa, tc, kf, cop = 1.006, 12.0, 0.30, 4.0  # the default HVAC, written out
+    ua_ground = bld.floor_area_m2 * 0.58e-3  # the slab, 0.58 W/(m2 K), to the ground at 26.9 C
+    cpa, tc, kf, cop = 1.006, 12.0, 0.55, 4.0  # the default HVAC, written out
     a_lag = np.exp(-dt_s / 60.0)
     beta = 60.0 / dt_s * (1 - a_lag)
     decay = (1 - 0.0004) ** dth
@@ -115,15 +123,18 @@ def test_convex_instance_matches_cvxpy(summer):
             u >= 7.5 * on, u <= 25.0 * on, z <= P[:H], z <= 25.0 * on, z >= P[:H] - 25.0 * (1 - on), P <= 25.0]
     cost = 0
     for k in range(H):
-        ext = ua * data["tout"][k] + data["gains"][k] + data["d"] - Q[:, k]
+        ext = ua * data["tout"][k] + ua_ground * 26.9 + data["gains"][k] + data["d"] - Q[:, k]
         cons.append(T[:, k + 1] == phi @ T[:, k] + bq @ ext)
         cons += [T[:, k + 1] - shi[:, k] <= data["upper"][k], T[:, k + 1] + slo[:, k] >= data["lower"][k]]
         tav = 0.5 * (T[:, k] + T[:, k + 1])
         cons.append(Q[:, k] <= cpa * cp_.multiply(hvp.flow_hi, tav - tc))
         dref = tref[:, k] - tc
-        mk = cp_.sum(cp_.multiply(1 / dref, Q[:, k]) - cp_.multiply(qref[:, k] / dref**2, tav - tref[:, k])) / cpa
+        zone_m = (cp_.multiply(1 / dref, Q[:, k]) - cp_.multiply(qref[:, k] / dref**2, tav - tref[:, k])) / cpa
+        mk = cp_.sum(zone_m)
         fan = kf * (2 * mref[k] * mk - mref[k] ** 2)
-        chil = cp_.sum(Q[:, k]) / cop
+        # sensible coil load of the mixed air, plus the latent load linear in the zone airflows
+        chil = ((1 - share[k]) * cp_.sum(Q[:, k]) + share[k] * cpa * mk * (data["tout"][k] - tc)
+                + latent_beta[:, k] @ zone_m) / cop
         cons.append(E[k + 1] == decay * E[k] + 0.95 * pch[k] * dth - pdis[k] * dth / 0.95)
         cons.append(P[k + 1] == u[k] + (z[k] - u[k]) * a_lag)
         mean = u[k] + (z[k] - u[k]) * beta
@@ -201,6 +212,8 @@ def test_empc_weights_change_without_rebuild(summer):
     empc.reset(summer, 0)
     for _ in range(20):  # to mid-morning, when cooling matters
         sim.step(RuleBasedController.safe_setpoints(empc, sim.observe()))
+    # zones inside the band but above the setpoint: the comfort weight pulls them down, the energy weight not
+    sim.state.zone_temperature_c[:] = 24.8
     obs, fc = sim.observe(), sim.forecast(empc.horizon)
     problem = empc.problem
     empc.set_weights(0.9, 0.1)

@@ -16,9 +16,12 @@ finite = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False, allow_infinit
 
 
 def make_inputs(params, b=1, outdoor=33.0, gains=0.5, non_hvac=5.0, pv=8.0, price=5.0, grid=True):
+    """A slot's inputs, with humid outdoor air, ventilation and occupants' moisture (a monsoon afternoon)."""
     s, n = params.substeps, params.n_zones
     return SlotInputs(np.full((b, s), outdoor), np.full((b, s, n), gains), np.full((b, s), non_hvac),
-                      np.full((b, s), pv), np.full(b, price), np.full(b, price * 0.3), np.full(b, grid))
+                      np.full((b, s), pv), np.full(b, price), np.full(b, price * 0.3), np.full(b, grid),
+                      outdoor_humidity_kg_kg=np.full((b, s), 0.021), latent_gains_kw=np.full((b, s, n), 0.2),
+                      ventilation_kg_s=np.full((b, s), 0.18))
 
 
 def balance_residual(r):

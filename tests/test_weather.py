@@ -20,6 +20,7 @@ import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
 from twin import _data
+from twin.moisture import humidity_ratio_at_rh_kg_kg, relative_humidity
 from twin.weather import (
     _ARRAY_FIELDS,
     CLEARSKY_INDEX_BOUNDS,
@@ -51,7 +52,11 @@ def _monthly_stats(days: list[WeatherDay]) -> dict[str, np.ndarray]:
     ghi = np.array([d.ghi_w_m2.sum() for d in days]) * step_h / 1000.0
     clearsky = np.array([d.clearsky_ghi_w_m2.sum() for d in days]) * step_h / 1000.0
     k = np.array([d.clearsky_index for d in days])
+    humidity = np.array([d.outdoor_humidity_ratio_kg_kg for d in days])
     daily = {
+        "w": humidity.mean(axis=1),
+        "rh": relative_humidity(temperature, humidity).mean(axis=1),
+        "rh_max": relative_humidity(temperature, humidity).max(axis=1),
         "t_max": temperature.max(axis=1),
         "t_min": temperature.min(axis=1),
         "t_mid": 0.5 * (temperature.max(axis=1) + temperature.min(axis=1)),
@@ -110,6 +115,20 @@ def test_bad_arguments():
 # --------------------------------------------------------------------------------------------------
 # Calibration against the normals
 # --------------------------------------------------------------------------------------------------
+
+
+def test_ensemble_monthly_humidity_matches_normals(ensemble):
+    """Each month's mean humidity ratio is the air's at the normals' mean temperature and mean relative
+    humidity within 2 %; the mean relative humidity is the normals' within 6 points (the humidity ratio is
+    held over the day while the temperature swings); the air never holds more than saturation."""
+    w = np.mean([e["w"] for e in ensemble], axis=0)
+    target = humidity_ratio_at_rh_kg_kg(NORMALS["t_mean_c"], NORMALS["rh_mean_pct"] / 100.0)
+    print("\nensemble monthly humidity ratio error [%]:", np.round(100 * (w / target - 1), 2))
+    assert np.all(np.abs(w / target - 1.0) < 0.02)
+    rh = 100 * np.mean([e["rh"] for e in ensemble], axis=0)
+    print("ensemble monthly RH minus normal [points]:", np.round(rh - NORMALS["rh_mean_pct"], 1))
+    assert np.all(np.abs(rh - NORMALS["rh_mean_pct"]) < 6.0)
+    assert max(e["rh_max"].max() for e in ensemble) <= 1.0 + 1e-12
 
 
 def test_ensemble_monthly_temperature_matches_normals(ensemble):

@@ -83,8 +83,9 @@ def test_stable_for_stiff_air_only_capacitance(params):
 def test_system_matrix_structure(params):
     b, h = params.building, params.hvac
     a = zone_system(np.zeros((1, 7)), b, h)[0]
-    # rows of -C A sum to the exterior conductance (Laplacian plus diagonal)
-    assert_allclose((-(a * b.capacitance_kj_k[:, None])).sum(axis=1), b.ua_exterior_kw_k, rtol=1e-12)
+    # rows of -C A sum to the exterior and ground conductances (Laplacian plus diagonal)
+    assert_allclose((-(a * b.capacitance_kj_k[:, None])).sum(axis=1), b.ua_exterior_kw_k + b.ua_ground_kw_k,
+                    rtol=1e-12)
     phi, gamma = zone_transition(np.zeros((2, 7)), b, h, 300.0)
     assert phi.shape == gamma.shape == (2, 7, 7)
     assert np.all(np.linalg.eigvals(phi[0]).real < 1.0)

@@ -4,16 +4,18 @@ The error models follow BOPTEST's approach: errors are AR(1) processes over the 
 start small and grow towards a stationary level, and they are drawn from a generator seeded by
 (seed, date, slot) so a forecast is reproducible and independent of which other forecasts were asked.
 
-========= ================================ ===================================== ====================
-level     outdoor temperature (additive)   irradiance, PV, solar gains (relative) price (relative)
-========= ================================ ===================================== ====================
-none      0                                0                                     0
-low       0.15 K per slot, phi 0.9         0.04 per slot, phi 0.85               0.02, phi 0.9
-medium    0.30 K                           0.08                                  0.05
-high      0.60 K                           0.15                                  0.10
-========= ================================ ===================================== ====================
+========= ============================ ================================== ================= ====================
+level     outdoor temperature (add.)   irradiance, PV, solar gains (rel.) price (relative)  outdoor humidity (rel.)
+========= ============================ ================================== ================= ====================
+none      0                            0                                  0                 0
+low       0.15 K per slot, phi 0.9     0.04 per slot, phi 0.85            0.02, phi 0.9     0.01, phi 0.9
+medium    0.30 K                       0.08                               0.05              0.02
+high      0.60 K                       0.15                               0.10              0.04
+========= ============================ ================================== ================= ====================
 
-Stationary standard deviations are sigma / sqrt(1 - phi^2): about 0.34 / 0.69 / 1.4 K for temperature.
+Stationary standard deviations are sigma / sqrt(1 - phi^2): about 0.34 / 0.69 / 1.4 K for temperature,
+2.3 / 4.6 / 9 % for the outdoor humidity ratio (a dew point off by about 0.4 / 0.8 / 1.5 K). The
+ventilation the occupants need and their latent heat follow the nominal schedule, like the internal gains.
 Internal gains and the non-HVAC load are forecast by the nominal office schedule: the realised day's
 random factors are never in a forecast. Published tariffs are known exactly; synthetic real-time prices
 get the price error when ``forecast.price_error`` is true. Outages are in the forecast only when
@@ -36,12 +38,13 @@ if TYPE_CHECKING:  # the world pulls in pvlib; a forecast's consumers need not
 
 __all__ = ["Forecast", "Forecaster", "ERROR_LEVELS"]
 
-#: level -> (temperature sigma [K], phi), (irradiance sigma [-], phi), (price sigma [-], phi)
+#: level -> (temperature sigma [K], phi), (irradiance sigma [-], phi), (price sigma [-], phi),
+#: (outdoor humidity ratio sigma [-], phi)
 ERROR_LEVELS = {
-    "none": ((0.0, 0.9), (0.0, 0.85), (0.0, 0.9)),
-    "low": ((0.15, 0.9), (0.04, 0.85), (0.02, 0.9)),
-    "medium": ((0.30, 0.9), (0.08, 0.85), (0.05, 0.9)),
-    "high": ((0.60, 0.9), (0.15, 0.85), (0.10, 0.9)),
+    "none": ((0.0, 0.9), (0.0, 0.85), (0.0, 0.9), (0.0, 0.9)),
+    "low": ((0.15, 0.9), (0.04, 0.85), (0.02, 0.9), (0.01, 0.9)),
+    "medium": ((0.30, 0.9), (0.08, 0.85), (0.05, 0.9), (0.02, 0.9)),
+    "high": ((0.60, 0.9), (0.15, 0.85), (0.10, 0.9), (0.04, 0.9)),
 }
 assert set(ERROR_LEVELS) == set(FORECAST_ERROR_LEVELS)
 
@@ -67,6 +70,9 @@ class Forecast:
     occupied: np.ndarray                 # (H,) bool
     comfort_lower_c: np.ndarray          # (H,) [C]
     comfort_upper_c: np.ndarray          # (H,) [C]
+    outdoor_humidity_kg_kg: np.ndarray | None = None  # (H,) humidity ratio (None: not forecast) [kg/kg]
+    ventilation_kg_s: np.ndarray | None = None        # (H,) outdoor air the occupants need (nominal) [kg/s]
+    latent_gains_kw: np.ndarray | None = None         # (H, n) occupants' latent heat (nominal schedule) [kW]
 
     @property
     def gains_kw(self) -> np.ndarray:
@@ -104,11 +110,12 @@ class Forecaster:
         if horizon < 1:
             raise ValueError(f"forecast horizon must be >= 1 slot, got {horizon}")
         truth = self.world.horizon(date, slot, horizon)
-        (st, pt), (si, pi), (sp, pp) = ERROR_LEVELS[self.error]
+        (st, pt), (si, pi), (sp, pp), (sw, pw) = ERROR_LEVELS[self.error]
         rng = np.random.default_rng([self.seed, date.toordinal(), int(slot)])
         e_t = _ar1(rng, horizon, st, pt)
         e_i = _ar1(rng, horizon, si, pi)
         e_p = _ar1(rng, horizon, sp, pp)
+        e_w = _ar1(rng, horizon, sw, pw)  # drawn last: the other errors are those of a forecast without it
         solar_factor = np.clip(1.0 + e_i, 0.0, None)
         price_factor = np.clip(1.0 + e_p, 0.05, None) if self.price_error else np.ones(horizon)
         grid = truth["grid_available"] if self.outages_announced else np.ones(horizon, bool)
@@ -126,4 +133,7 @@ class Forecaster:
             occupied=truth["occupied"].copy(),
             comfort_lower_c=truth["comfort_lower_c"].copy(),
             comfort_upper_c=truth["comfort_upper_c"].copy(),
+            outdoor_humidity_kg_kg=truth["outdoor_humidity_kg_kg"] * np.clip(1.0 + e_w, 0.05, None),
+            ventilation_kg_s=truth["ventilation_kg_s"].copy(),
+            latent_gains_kw=truth["latent_gains_nominal_kw"].copy(),
         )

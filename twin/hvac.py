@@ -2,18 +2,24 @@
 
 - Fan: P_f = k_f M^2, M = sum_i mdot_i the total supply flow.
 - Zone cooling: Q_cool,i = c_p mdot_i (T_i - T_c), the heat the supply air takes out of zone i.
-- Coil load: c_p M (T_s - T_c) with T_s = (1 - f) T_return + f T_out the mixed air entering the coil,
-  T_return the flow-weighted zone temperature and f the outdoor-air share; equivalently
-  (1 - f) sum_i Q_cool,i + f c_p M (T_out - T_c), which is linear in the zone cooling powers.
-- Chiller: P_c = max(coil load, 0) / COP (the paper's eta, used as a divisor).
+- Outdoor air: the air handler mixes outdoor air into the return air, the ventilation the occupants need
+  (V, scheduled with the occupancy, ASHRAE 62.1's rates) or at least a fixed share f0 of the supply:
+  f = max(f0, V / M), at most 1 (a supply smaller than the ventilation need is all outdoor air)
+  (:func:`outdoor_air_share`). The outdoor air leaves the zones again as exhaust and exfiltration, so the
+  zones see the same supply at T_c; the coil sees it.
+- Coil sensible load: c_p M (T_s - T_c) with T_s = (1 - f) T_return + f T_out the mixed air entering the
+  coil, T_return the flow-weighted zone temperature; equivalently (1 - f) sum_i Q_cool,i + f c_p M
+  (T_out - T_c), which is linear in the zone cooling powers for a given share.
+- Chiller: P_c = (max(sensible coil load, 0) + latent coil load) / COP (the paper's eta, used as a
+  divisor); the latent load, the water the coil condenses, is the moisture model's (``twin/moisture.py``).
 
 One model, many consumers: the plant evaluates these on arrays (:func:`hvac_power_kw`); the MPC family
-takes the zone cooling powers as its decisions and builds its HVAC power from :func:`coil_load_kw`,
-:func:`chiller_power_linear_kw` (the coil load is >= 0 there: Q_cool >= 0 and no outdoor air colder than
-the coil in the default building) and the fan. The only nonlinearity left is the airflow that a cooling
-power needs, M = sum_i Q_cool,i / (c_p (T_i - T_c)), inside the fan's k_f M^2: the MPC linearises M in
-(Q_cool, T) at a reference plan (:func:`airflow_linearised_kg_s`) and the fan at a reference airflow
-(:func:`fan_power_tangent_kw`), and prices the fan's curvature as a proximal term (controllers/mpc.py).
+takes the zone cooling powers as its decisions and builds its HVAC power from :func:`coil_load_kw` (with
+the outdoor air share at its reference airflow), :func:`chiller_power_linear_kw` (the coil load is >= 0
+there: Q_cool >= 0 and no outdoor air colder than the coil in the default building) and the fan. The only
+nonlinearity left is the airflow that a cooling power needs, M = sum_i Q_cool,i / (c_p (T_i - T_c)),
+inside the fan's k_f M^2: the MPC linearises M in (Q_cool, T) at a reference plan
+(:func:`airflow_linearised_kg_s`) and the fan at a reference airflow (:func:`fan_power_tangent_kw`), and prices the fan's curvature as a proximal term (controllers/mpc.py).
 """
 
 from __future__ import annotations
@@ -29,6 +35,9 @@ from ._checks import check, fraction, positive
 __all__ = [
     "HvacParams",
     "MIN_COIL_APPROACH_K",
+    "outdoor_air_share",
+    "ventilation_kg_s",
+    "coil_sensible_kw",
     "fan_power_kw",
     "fan_power_tangent_kw",
     "zone_cooling_kw",
@@ -50,8 +59,8 @@ MIN_COIL_APPROACH_K = 0.5
 class HvacParams:
     """Central air handler with one supply fan and a chiller coil, VAV boxes per zone.
 
-    Fan: P_f = k_f M^2. Chiller: P_c = c_p / COP * M * (T_s - T_c), T_s the mixed air entering the coil
-    (flow-weighted return air, plus an outdoor-air fraction), M = sum_i mdot_i the total flow.
+    Fan: P_f = k_f M^2. Chiller: P_c = (c_p M (T_s - T_c) + latent) / COP, T_s the mixed air entering the
+    coil (flow-weighted return air and outdoor air), M = sum_i mdot_i the total flow.
     """
 
     min_flow_kg_s: tuple[float, ...]
@@ -67,7 +76,13 @@ class HvacParams:
     coil_leaving_c: float = 12.0
     """Coil leaving (supply) air temperature T_c. [C]"""
     outdoor_air_fraction: float = 0.0
-    """Share of outdoor air in the air entering the coil. [-]"""
+    """Smallest share f0 of outdoor air in the air entering the coil. [-]"""
+    ventilation_l_s_per_person: float = 0.0
+    """Outdoor air per occupant, R_p of ASHRAE 62.1 (2.5 for office space); 0 for none. [L/s]"""
+    ventilation_l_s_per_m2: float = 0.0
+    """Outdoor air per m2 of floor while occupied, R_a of ASHRAE 62.1 (0.3 for office space). [L/(s m2)]"""
+    outdoor_air_density_kg_m3: float = 1.2
+    """Density that turns the ventilation rates [L/s] into mass flows (ASHRAE's standard air). [kg/m3]"""
 
     def __post_init__(self) -> None:
         check(len(self.min_flow_kg_s) == len(self.max_flow_kg_s), "hvac", "min_flow_kg_s",
@@ -80,6 +95,8 @@ class HvacParams:
         check(math.isfinite(self.coil_leaving_c) and -10 <= self.coil_leaving_c <= 30, "hvac",
                "coil_leaving_c", "in [-10, 30] C", self.coil_leaving_c)
         fraction(self, "outdoor_air_fraction")
+        positive(self, "ventilation_l_s_per_person", "ventilation_l_s_per_m2", strict=False)
+        positive(self, "outdoor_air_density_kg_m3")
 
     @cached_property
     def flow_lo(self) -> np.ndarray:
@@ -88,6 +105,31 @@ class HvacParams:
     @cached_property
     def flow_hi(self) -> np.ndarray:
         return np.asarray(self.max_flow_kg_s, float)
+
+
+def ventilation_kg_s(people, floor_area_m2, occupied_share, hvac: HvacParams):
+    """Outdoor air the occupants need, ASHRAE 62.1's breathing-zone rate R_p P + R_a A, with the area part
+    scaled by the occupied share (none in an empty building). [kg/s]
+
+    Parameters
+    ----------
+    people : array (...)
+        Occupants. [-]
+    floor_area_m2 : float
+        Floor area served. [m2]
+    occupied_share : array (...)
+        Occupied share of the building (0 empty, 1 fully occupied). [-]
+    """
+    litres = (hvac.ventilation_l_s_per_person * np.asarray(people, float)
+              + hvac.ventilation_l_s_per_m2 * floor_area_m2 * np.asarray(occupied_share, float))
+    return litres * hvac.outdoor_air_density_kg_m3 / 1000.0
+
+
+def outdoor_air_share(total_flow_kg_s, ventilation_kg_s_, hvac: HvacParams) -> np.ndarray:
+    """Outdoor air share f of the air entering the coil: max(f0, V / M), at most 1; f0 where no air flows. [-]"""
+    m = np.asarray(total_flow_kg_s, float)
+    need = np.where(m > 0, np.asarray(ventilation_kg_s_, float) / np.where(m > 0, m, 1.0), 0.0)
+    return np.minimum(np.maximum(hvac.outdoor_air_fraction, need), 1.0)
 
 
 def fan_power_kw(total_flow_kg_s, hvac: HvacParams):
@@ -106,27 +148,30 @@ def zone_cooling_kw(temperature_c, flow_kg_s, hvac: HvacParams):
     return hvac.supply_cp_kj_kg_k * flow_kg_s * (temperature_c - hvac.coil_leaving_c)
 
 
-def coil_load_kw(zone_cooling_total_kw, total_flow_kg_s, outdoor_c, hvac: HvacParams):
-    """Coil load (1 - f) sum_i Q_cool,i + f c_p M (T_out - T_c) = c_p M (T_s - T_c). [kW]
+def coil_load_kw(zone_cooling_total_kw, total_flow_kg_s, outdoor_c, hvac: HvacParams, outdoor_share=None):
+    """Sensible coil load (1 - f) sum_i Q_cool,i + f c_p M (T_out - T_c) = c_p M (T_s - T_c), f the outdoor
+    air share (``outdoor_share``; None: the fixed share f0). [kW]
 
     Plain arithmetic (arrays or CasADi symbols)."""
-    f = hvac.outdoor_air_fraction
+    f = hvac.outdoor_air_fraction if outdoor_share is None else outdoor_share
     return ((1.0 - f) * zone_cooling_total_kw
             + f * hvac.supply_cp_kj_kg_k * total_flow_kg_s * (outdoor_c - hvac.coil_leaving_c))
 
 
-def chiller_power_kw(coil_load, hvac: HvacParams) -> np.ndarray:
-    """P_c = max(coil load, 0) / COP: a coil never heats. [kW]"""
-    return np.maximum(np.asarray(coil_load, float), 0.0) / hvac.chiller_cop
+def chiller_power_kw(coil_load, hvac: HvacParams, latent_kw=0.0) -> np.ndarray:
+    """P_c = (max(sensible coil load, 0) + latent coil load) / COP: a coil never heats. [kW]"""
+    return (np.maximum(np.asarray(coil_load, float), 0.0) + np.asarray(latent_kw, float)) / hvac.chiller_cop
 
 
-def chiller_power_linear_kw(coil_load, hvac: HvacParams):
-    """P_c = coil load / COP, for a coil load known to be >= 0 (the MPC's form; arithmetic). [kW]"""
-    return coil_load / hvac.chiller_cop
+def chiller_power_linear_kw(coil_load, hvac: HvacParams, latent_kw=0.0):
+    """P_c = (coil load + latent load) / COP, for a coil load known to be >= 0 (the MPC's form;
+    arithmetic). [kW]"""
+    return (coil_load + latent_kw) / hvac.chiller_cop
 
 
-def hvac_power_kw(temperature_c, flow_kg_s, outdoor_c, hvac: HvacParams) -> tuple[np.ndarray, np.ndarray]:
-    """(fan, chiller) electrical power of airflows at zone temperatures and an outdoor temperature.
+def coil_sensible_kw(temperature_c, flow_kg_s, outdoor_c, hvac: HvacParams, ventilation_kg_s_=0.0) -> np.ndarray:
+    """Sensible coil load of airflows at zone temperatures, an outdoor temperature and a ventilation need,
+    floored at 0 (a coil never heats). [kW], shape (...)
 
     Parameters
     ----------
@@ -136,16 +181,42 @@ def hvac_power_kw(temperature_c, flow_kg_s, outdoor_c, hvac: HvacParams) -> tupl
         Supply airflow per zone. [kg/s]
     outdoor_c : array (...)
         Outdoor air temperature. [C]
+    ventilation_kg_s_ : array (...)
+        Outdoor air the occupants need (:func:`ventilation_kg_s`). [kg/s]
+    """
+    flow = np.asarray(flow_kg_s, float)
+    total = flow.sum(axis=-1)
+    cooling = zone_cooling_kw(np.asarray(temperature_c, float), flow, hvac).sum(axis=-1)
+    share = outdoor_air_share(total, ventilation_kg_s_, hvac)
+    return np.maximum(coil_load_kw(cooling, total, np.asarray(outdoor_c, float), hvac, share), 0.0)
+
+
+def hvac_power_kw(temperature_c, flow_kg_s, outdoor_c, hvac: HvacParams, ventilation_kg_s_=0.0,
+                  latent_kw=0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(fan, chiller) electrical power of airflows at zone temperatures and an outdoor temperature, with the
+    ventilation need and the coil's latent load (``twin.moisture.coil_latent_kw``; 0 for a sensible-only
+    plant).
+
+    Parameters
+    ----------
+    temperature_c : array (..., n)
+        Zone (return air) temperatures. [C]
+    flow_kg_s : array (..., n)
+        Supply airflow per zone. [kg/s]
+    outdoor_c : array (...)
+        Outdoor air temperature. [C]
+    ventilation_kg_s_ : array (...)
+        Outdoor air the occupants need. [kg/s]
+    latent_kw : array (...)
+        Latent coil load. [kW]
 
     Returns
     -------
     (fan [kW], chiller [kW]), each of shape (...).
     """
     flow = np.asarray(flow_kg_s, float)
-    total = flow.sum(axis=-1)
-    cooling = zone_cooling_kw(np.asarray(temperature_c, float), flow, hvac).sum(axis=-1)
-    coil = coil_load_kw(cooling, total, np.asarray(outdoor_c, float), hvac)
-    return fan_power_kw(total, hvac), chiller_power_kw(coil, hvac)
+    coil = coil_sensible_kw(temperature_c, flow, outdoor_c, hvac, ventilation_kg_s_)
+    return fan_power_kw(flow.sum(axis=-1), hvac), chiller_power_kw(coil, hvac, latent_kw)
 
 
 def airflow_kg_s(cooling_kw, temperature_c, hvac: HvacParams):

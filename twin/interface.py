@@ -39,6 +39,8 @@ class Observation:
     grid_export_kw: float = 0.0
     flow_kg_s: np.ndarray | None = None  # (n,) applied in the previous slot [kg/s]
     disturbance_kw: np.ndarray | None = None  # (n,) estimated unmeasured gains, if an estimator gives it [kW]
+    zone_humidity_kg_kg: np.ndarray | None = None  # (n,) zone humidity ratios, if measured [kg/kg]
+    outdoor_humidity_kg_kg: float | None = None    # outdoor humidity ratio now, if measured [kg/kg]
     flags: tuple[str, ...] = field(default_factory=tuple)
 
     @property

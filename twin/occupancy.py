@@ -2,7 +2,8 @@
 
 Lights and equipment are electrical loads whose power ends up as heat in the zones, so the same
 schedule gives both the zones' internal gains and the non-HVAC load on the bus (plus a base load outside
-the zones): no energy appears on one side without the other. People add sensible heat only.
+the zones): no energy appears on one side without the other. People add sensible heat, and latent heat
+(the water they give off, which the moisture model turns into zone humidity and the coil's latent load).
 
 The nominal schedule is what a controller can know (it is in the forecast); the realised day multiplies
 occupancy and equipment use by a random daily factor per zone, which a controller cannot see.
@@ -44,7 +45,10 @@ class LoadParams:
     people_per_m2: float = 0.1
     """Occupant density at full occupancy. [1/m2]"""
     sensible_w_per_person: float = 75.0
-    """Sensible heat per occupant. [W]"""
+    """Sensible heat per occupant (ASHRAE Fundamentals ch. 18, moderately active office work). [W]"""
+    latent_w_per_person: float = 55.0
+    """Latent heat per occupant, the water they give off times h_fg (ASHRAE Fundamentals ch. 18, moderately
+    active office work). [W]"""
     unoccupied_lighting_fraction: float = 0.10
     """Lighting left on when the office is empty. [-]"""
     unoccupied_equipment_fraction: float = 0.35
@@ -66,7 +70,7 @@ class LoadParams:
 
     def __post_init__(self) -> None:
         for name in ("lighting_w_m2", "equipment_w_m2", "people_per_m2", "sensible_w_per_person",
-                     "daily_variation"):
+                     "latent_w_per_person", "daily_variation"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ParameterError(f"loads.{name} must be >= 0, got {v!r}")
@@ -124,9 +128,9 @@ def internal_loads(date: dt.date, hours: np.ndarray, floor_area_m2: np.ndarray, 
 
     Returns
     -------
-    gains_kw : array (N, n), occupancy_share : array (N,), non_hvac_kw : array (N,)
-        Heat to each zone [kW], the nominal occupied share [-], and the electrical load of lights,
-        equipment and the base load [kW].
+    gains_kw : array (N, n), occupancy_share : array (N,), non_hvac_kw : array (N,), latent_kw : array (N, n)
+        Sensible heat to each zone [kW], the nominal occupied share [-], the electrical load of lights,
+        equipment and the base load [kW], and the occupants' latent heat in each zone [kW].
     """
     occ = occupancy_fraction(date, hours, loads)
     area = np.asarray(floor_area_m2, float)
@@ -143,4 +147,5 @@ def internal_loads(date: dt.date, hours: np.ndarray, floor_area_m2: np.ndarray, 
     electric_kw = (light + equip) * area / 1000.0
     gains_kw = electric_kw + people * area / 1000.0
     non_hvac_kw = electric_kw.sum(axis=1) + base_load_kw
-    return gains_kw, occ, non_hvac_kw
+    latent_kw = loads.people_per_m2 * loads.latent_w_per_person * occ_z * area / 1000.0
+    return gains_kw, occ, non_hvac_kw, latent_kw

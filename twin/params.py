@@ -1,7 +1,7 @@
 """The plant's parameters gathered: :class:`PlantParams` holds one frozen dataclass per component, each
 defined in its component's module beside its equations (``twin/zones.py``, ``twin/hvac.py``,
-``twin/pv.py``, ``twin/battery.py``, ``twin/diesel.py``, ``twin/grid.py``). This module re-exports them so
-that a consumer imports every parameter class from one place.
+``twin/moisture.py``, ``twin/pv.py``, ``twin/battery.py``, ``twin/diesel.py``, ``twin/grid.py``). This module
+re-exports them so that a consumer imports every parameter class from one place.
 
 Every field carries its unit in its name or docstring; ``__post_init__`` validates each field and names
 the field and the bad value in the message. Derived quantities (the thermal network, capacitances) are
@@ -21,6 +21,7 @@ from .battery import BatteryParams
 from .diesel import DieselParams
 from .grid import GridParams
 from .hvac import HvacParams
+from .moisture import MoistureParams
 from .pv import PvParams
 from .zones import THERMAL_MASS_CLASSES_KJ_M2K, BuildingParams
 
@@ -32,6 +33,7 @@ __all__ = [
     "BatteryParams",
     "DieselParams",
     "GridParams",
+    "MoistureParams",
     "PlantParams",
     "ParameterError",
     "dataclass_to_dict",
@@ -55,6 +57,8 @@ class PlantParams:
     battery: BatteryParams = field(default_factory=BatteryParams)
     diesel: DieselParams = field(default_factory=DieselParams)
     grid: GridParams = field(default_factory=GridParams)
+    moisture: MoistureParams | None = None
+    """The moisture model (zone humidity, the coil's latent load); None: sensible only, as the paper's plant."""
     base_load_kw: float = 2.0
     """Non-HVAC electrical load outside the zones, always on (lifts, pumps, IT room). [kW]"""
     slot_s: int = 1800

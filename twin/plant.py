@@ -13,6 +13,10 @@ lag allows (``dg_pickup_kw``); then the battery departs from its command within 
 shed (airflows scaled down, so the zones see it) and then other load, both reported as unserved energy;
 on a surplus, the battery charges more, then PV is curtailed and then the generator is throttled. Nothing
 is absorbed silently: every departure from a command is an output.
+
+With a moisture model (``PlantParams.moisture``) the state also holds each zone's humidity ratio, stepped
+exactly sub-step by sub-step (``twin.moisture.zone_moisture_step``), and the chiller removes the coil's
+latent load with its sensible load; without one the plant is sensible only (the paper's).
 """
 
 from __future__ import annotations
@@ -24,8 +28,9 @@ import numpy as np
 from . import battery as bat
 from . import diesel as dg
 from .grid import energy_cost_rs, grid_limits_kw, net_demand_kw, unserved_cost_rs
-from .hvac import hvac_power_kw
+from .hvac import chiller_power_kw, coil_sensible_kw, fan_power_kw, outdoor_air_share
 from .kpi import band_violation_integral_kh
+from .moisture import default_zone_humidity_kg_kg, moisture_gain_kg_s, zone_moisture_step
 from .params import PlantParams
 from .zones import zone_input_k_s, zone_transition
 
@@ -49,13 +54,17 @@ class PlantState:
     """(B,) battery state of charge. [-]"""
     dg_power_kw: np.ndarray
     """(B,) diesel generator output (the lag state). [kW]"""
+    zone_humidity_kg_kg: np.ndarray | None = None
+    """(B, n) zone humidity ratios [kg/kg]; None: the plant's moisture model starts the zones at its
+    ``initial_relative_humidity`` (50 %) at their temperatures. Unused by a plant without moisture model."""
 
     @property
     def batch(self) -> int:
         return self.zone_temperature_c.shape[0]
 
     def copy(self) -> PlantState:
-        return PlantState(self.zone_temperature_c.copy(), self.soc.copy(), self.dg_power_kw.copy())
+        w = None if self.zone_humidity_kg_kg is None else self.zone_humidity_kg_kg.copy()
+        return PlantState(self.zone_temperature_c.copy(), self.soc.copy(), self.dg_power_kw.copy(), w)
 
 
 @dataclass
@@ -92,6 +101,12 @@ class SlotInputs:
     """(B,) lower edge of the slot's comfort band (None: no band, no discomfort). [C]"""
     comfort_upper_c: np.ndarray | None = None
     """(B,) upper edge of the slot's comfort band. [C]"""
+    outdoor_humidity_kg_kg: np.ndarray | None = None
+    """(B, S) outdoor humidity ratio (required by a plant with a moisture model). [kg/kg]"""
+    latent_gains_kw: np.ndarray | None = None
+    """(B, S, n) occupants' latent heat per zone (None: none). [kW]"""
+    ventilation_kg_s: np.ndarray | None = None
+    """(B, S) outdoor air the occupants need, mixed into the supply by the air handler (None: none). [kg/s]"""
 
 
 @dataclass
@@ -103,7 +118,11 @@ class SlotResult:
     flow_kg_s: np.ndarray                   # (B, n) applied mean airflow [kg/s]
     flow_clip_kg_s: np.ndarray              # (B, n) command minus applied, from the bounds [kg/s]
     hvac_fan_kw: np.ndarray
-    hvac_chiller_kw: np.ndarray
+    hvac_chiller_kw: np.ndarray             # (sensible + latent coil load) / COP
+    coil_sensible_kw: np.ndarray            # sensible coil load, thermal [kW]
+    coil_latent_kw: np.ndarray              # latent coil load (water condensed x h_fg), thermal [kW]
+    outdoor_air_kg_s: np.ndarray            # outdoor air through the air handler [kg/s]
+    zone_humidity_kg_kg: np.ndarray         # (B, n) at the end of the slot (NaN without moisture model) [kg/kg]
     hvac_kw: np.ndarray                     # served HVAC power (fan + chiller)
     hvac_shed_kw: np.ndarray                # HVAC demand not served (airflow scaled down)
     non_hvac_kw: np.ndarray                 # served non-HVAC load
@@ -201,8 +220,9 @@ def step_slot(params: PlantParams, state: PlantState, command: Command, inputs: 
     no_band = np.full(nb, _NO_BAND_C)
     band_lo = no_band * -1.0 if inputs.comfort_lower_c is None else np.asarray(inputs.comfort_lower_c, float)
     band_hi = no_band if inputs.comfort_upper_c is None else np.asarray(inputs.comfort_upper_c, float)
+    air = _air_inputs(params, state, inputs, t0)
     args = (params, t0, soc0, pdg0, flow, bat_cmd, dg_sp, inputs.outdoor_c, inputs.gains_kw, inputs.non_hvac_kw,
-            inputs.pv_available_kw, imp_lim, exp_lim, phi, gamma, band_lo, band_hi, ~grid_ok)
+            inputs.pv_available_kw, imp_lim, exp_lim, phi, gamma, band_lo, band_hi, ~grid_ok) + air
     if force_general:
         m = _general(*args)
     else:
@@ -228,6 +248,10 @@ def step_slot(params: PlantParams, state: PlantState, command: Command, inputs: 
         flow_clip_kg_s=flow_cmd - flow,
         hvac_fan_kw=m["fan"],
         hvac_chiller_kw=m["chiller"],
+        coil_sensible_kw=m["coil_sens"],
+        coil_latent_kw=m["coil_lat"],
+        outdoor_air_kg_s=m["oa"],
+        zone_humidity_kg_kg=m["w_end"] if params.moisture is not None else np.full((nb, nz), np.nan),
         hvac_kw=m["fan"] + m["chiller"],
         hvac_shed_kw=m["hvac_shed"],
         non_hvac_kw=m["nh"],
@@ -264,11 +288,39 @@ def step_slot(params: PlantParams, state: PlantState, command: Command, inputs: 
         total_cost_rs=import_cost - export_rev + fuel_cost + unserved_cost,
         discomfort_kh=m["disc"],
     )
-    return PlantState(m["t_end"], m["soc"], m["pdg"]), result
+    w_next = m["w_end"] if params.moisture is not None else None
+    return PlantState(m["t_end"], m["soc"], m["pdg"], w_next), result
+
+
+def _air_inputs(params: PlantParams, state: PlantState, inputs: SlotInputs, t0: np.ndarray) -> tuple:
+    """(zone humidity now (B, n), outdoor humidity (B, S), moisture gains (B, S, n) [kg/s], ventilation
+    (B, S) [kg/s]) for the slot; zeros where the plant has no moisture model."""
+    nb, n_sub = np.shape(inputs.outdoor_c)
+    nz = t0.shape[1]
+    vent = np.zeros((nb, n_sub)) if inputs.ventilation_kg_s is None else np.asarray(inputs.ventilation_kg_s, float)
+    mo = params.moisture
+    if mo is None:
+        return np.zeros((nb, nz)), np.zeros((nb, n_sub)), np.zeros((nb, n_sub, nz)), vent
+    if inputs.outdoor_humidity_kg_kg is None:
+        raise ValueError("inputs.outdoor_humidity_kg_kg is required by the plant's moisture model, got None")
+    w0 = (default_zone_humidity_kg_kg(t0, mo) if state.zone_humidity_kg_kg is None
+          else np.asarray(state.zone_humidity_kg_kg, float))
+    gain = (np.zeros((nb, n_sub, nz)) if inputs.latent_gains_kw is None
+            else moisture_gain_kg_s(inputs.latent_gains_kw, mo))
+    return w0, np.asarray(inputs.outdoor_humidity_kg_kg, float), gain, vent
+
+
+def _moisture(params, w, flow, w_out, gain, share, dt):
+    """One sub-step of the zones' humidity and the coil's latent load (zero without a moisture model)."""
+    if params.moisture is None:
+        return w, np.zeros(w.shape[0])
+    w_next, latent, _, _ = zone_moisture_step(w, flow, w_out, gain, share, params.building, params.hvac,
+                                              params.moisture, dt)
+    return w_next, latent
 
 
 def _fast(params, t0, soc0, pdg0, flow, bat_cmd, dg_sp, outdoor, gains, non_hvac, pv, imp_lim, exp_lim, phi, gamma,
-          band_lo, band_hi, islanded):
+          band_lo, band_hi, islanded, w0, w_out, moist, vent):
     """The slot assuming the bus balances on the grid at the commanded battery power (clipped to its power
     limits) with SOC inside its bounds throughout: the same component calls as :func:`_general`, without
     the order of resort, vectorised over buildings.
@@ -287,9 +339,17 @@ def _fast(params, t0, soc0, pdg0, flow, bat_cmd, dg_sp, outdoor, gains, non_hvac
     ts[:, 0] = t0
     for s in range(n_sub):
         ts[:, s + 1] = np.einsum("bij,bj->bi", phi, ts[:, s]) + gb[:, s]
-    # HVAC from the temperatures at the start of each sub-step
-    fan, chil = hvac_power_kw(ts[:, :n_sub], flow[:, None, :], outdoor, hv)
-    fan = fan[:, 0]  # the airflows are held over the slot
+    # HVAC: the sensible coil load from the temperatures at the start of each sub-step, the latent load
+    # over each sub-step from the zones' humidity
+    total = flow.sum(axis=-1)
+    share = outdoor_air_share(total[:, None], vent, hv)
+    sens = coil_sensible_kw(ts[:, :n_sub], flow[:, None, :], outdoor, hv, vent)
+    lat = np.zeros((nb, n_sub))
+    w = w0
+    for s in range(n_sub):
+        w, lat[:, s] = _moisture(params, w, flow, w_out[:, s], moist[:, s], share[:, s], dt)
+    chil = chiller_power_kw(sens, hv, lat)
+    fan = fan_power_kw(total, hv)  # the airflows are held over the slot
     # the battery at its command within its power limits, the generator's lag, the bus on the grid
     pb = bat.clip_power_kw(bat_cmd, bt)
     ch, dis = bat.split_power_kw(pb)
@@ -316,6 +376,8 @@ def _fast(params, t0, soc0, pdg0, flow, bat_cmd, dg_sp, outdoor, gains, non_hvac
         "disc": band_violation_integral_kh(ts[:, :n_sub], ts[:, 1:], band_lo[:, None, None], band_hi[:, None, None],
                                            dt_h).sum(axis=1),
         "flow": flow.copy(), "fan": fan, "chiller": chil.mean(axis=1), "hvac_shed": zero.copy(),
+        "coil_sens": sens.mean(axis=1), "coil_lat": lat.mean(axis=1), "oa": (share * total[:, None]).mean(axis=1),
+        "w_end": w,
         "nh": non_hvac.mean(axis=1), "nh_shed": zero.copy(), "pv": pv.mean(axis=1), "curt": zero.copy(),
         "bat": pb.copy(), "bat_feas": pb.copy(), "ch": ch, "dis": dis,
         "loss": loss_kwh / (n_sub * dt_h), "soc": np.minimum(np.maximum(e, e_lo), e_hi) / bt.capacity_kwh,
@@ -325,25 +387,35 @@ def _fast(params, t0, soc0, pdg0, flow, bat_cmd, dg_sp, outdoor, gains, non_hvac
 
 
 def _general(params, t0, soc0, pdg0, flow, bat_cmd, dg_sp, outdoor, gains, non_hvac, pv_avail, imp_lim, exp_lim,
-             phi, gamma, band_lo, band_hi, islanded):
+             phi, gamma, band_lo, band_hi, islanded, w0, w_out, moist, vent):
     """The slot sub-step by sub-step, with the bus's full order of resort (see the module docstring)."""
     bld, hv, bt, ds = params.building, params.hvac, params.battery, params.diesel
     n_sub, dt = params.substeps, float(params.substep_s)
     dt_h = dt / 3600.0
     nb, nz = t0.shape
     on = dg.running(dg_sp)
-    t, soc, pdg = t0.copy(), soc0.copy(), pdg0.copy()
+    t, soc, pdg, w = t0.copy(), soc0.copy(), pdg0.copy(), w0.copy()
     zeros = np.zeros(nb)
     acc = {k: zeros.copy() for k in (
         "fan", "chiller", "hvac_shed", "nh", "nh_shed", "pv", "curt", "bat", "ch", "dis",
-        "bat_feas", "loss", "dg", "dg_thr", "dg_pick", "fuel", "imp", "exp")}
+        "bat_feas", "loss", "dg", "dg_thr", "dg_pick", "fuel", "imp", "exp", "coil_sens", "coil_lat", "oa")}
+
+    def hvac_at(fl, rows, s):
+        """Fan, chiller, sensible and latent coil load, outdoor air and the zones' humidity after the
+        sub-step, for airflows ``fl`` of the buildings ``rows``."""
+        m_ = fl.sum(axis=-1)
+        share = outdoor_air_share(m_, vent[rows, s], hv)
+        sens = coil_sensible_kw(t[rows], fl, outdoor[rows, s], hv, vent[rows, s])
+        w_next, lat = _moisture(params, w[rows], fl, w_out[rows, s], moist[rows, s], share, dt)
+        return fan_power_kw(m_, hv), chiller_power_kw(sens, hv, lat), sens, lat, share * m_, w_next
     flow_acc = np.zeros((nb, nz))
     t_mean = np.zeros((nb, nz))
     discomfort = np.zeros((nb, nz))
 
+    everyone = np.arange(nb)
     for s in range(n_sub):
         tout = outdoor[:, s]
-        fan_full, chil_full = hvac_power_kw(t, flow, tout, hv)
+        fan_full, chil_full, sens_s, lat_s, oa_s, w_next = hvac_at(flow, everyone, s)
         hvac_dem = fan_full + chil_full
         nh = non_hvac[:, s]
         pv = pv_avail[:, s]
@@ -382,23 +454,29 @@ def _general(params, t0, soc0, pdg0, flow, bat_cmd, dg_sp, outdoor, gains, non_h
         u_eff = dg.effective_setpoint_kw(z, pdg_used, ds, dt)
         pdg = np.where((dg_thr > 0) | (pickup > 0), dg.lag_step(z, u_eff, ds, dt)[0], pdg_end)
 
-        # HVAC actually served: the airflows scaled by alpha; the fan goes with alpha^2 and the chiller with
-        # alpha at the sub-step's temperatures, so alpha solves alpha^2 F + alpha X = served power
+        # HVAC actually served: the airflows scaled by alpha, alpha in [0, 1] the root of served(alpha) =
+        # demand - shed (continuous, 0 at 0, the demand at 1), found by bisection to machine precision
         shed = hvac_shed > 1e-12
         flow_s, phi_s, gamma_s = flow, phi, gamma
         fan_s, chil_s = fan_full, chil_full
         if shed.any():
+            rows = np.nonzero(shed)[0]
+            target = (hvac_dem - hvac_shed)[rows]
+            lo_a, hi_a = np.zeros(rows.size), np.ones(rows.size)
+            for _ in range(60):
+                mid = 0.5 * (lo_a + hi_a)
+                f_, c_ = hvac_at(flow[rows] * mid[:, None], rows, s)[:2]
+                up = f_ + c_ < target
+                lo_a, hi_a = np.where(up, mid, lo_a), np.where(up, hi_a, mid)
             alpha = np.ones(nb)
-            served = hvac_dem - hvac_shed
-            f_, x_ = fan_full[shed], chil_full[shed]
-            disc = np.sqrt(x_**2 + 4.0 * f_ * served[shed])
-            a = np.where(f_ > 1e-12, (disc - x_) / (2.0 * np.maximum(f_, 1e-12)),
-                         served[shed] / np.maximum(x_, 1e-12))
-            alpha[shed] = np.minimum(np.maximum(a, 0.0), 1.0)
+            alpha[rows] = 0.5 * (lo_a + hi_a)
             flow_s = flow * alpha[:, None]
             phi_s, gamma_s = phi.copy(), gamma.copy()
             phi_s[shed], gamma_s[shed] = zone_transition(flow_s[shed], bld, hv, dt)
-            fan_s, chil_s = hvac_power_kw(t, flow_s, tout, hv)
+            fan_s, chil_s, sens_s, lat_s, oa_s, w_next = (a.copy() for a in (fan_s, chil_s, sens_s, lat_s, oa_s,
+                                                                               w_next))
+            got = hvac_at(flow_s[rows], rows, s)
+            fan_s[rows], chil_s[rows], sens_s[rows], lat_s[rows], oa_s[rows], w_next[rows] = got
 
         b = zone_input_k_s(tout, flow_s, gains[:, s, :], bld, hv)
         t_next = np.einsum("bij,bj->bi", phi_s, t) + np.einsum("bij,bj->bi", gamma_s, b)
@@ -407,6 +485,9 @@ def _general(params, t0, soc0, pdg0, flow, bat_cmd, dg_sp, outdoor, gains, non_h
 
         acc["fan"] += fan_s
         acc["chiller"] += chil_s
+        acc["coil_sens"] += sens_s
+        acc["coil_lat"] += lat_s
+        acc["oa"] += oa_s
         acc["hvac_shed"] += hvac_shed
         acc["nh"] += nh - nh_shed
         acc["nh_shed"] += nh_shed
@@ -426,9 +507,9 @@ def _general(params, t0, soc0, pdg0, flow, bat_cmd, dg_sp, outdoor, gains, non_h
         flow_acc += flow_s
         t_mean += 0.5 * (t + t_next)
         discomfort += band_violation_integral_kh(t, t_next, band_lo[:, None], band_hi[:, None], dt_h)
-        t, soc = t_next, soc_next
+        t, soc, w = t_next, soc_next, w_next
 
     m = {k: v / n_sub for k, v in acc.items()}
     m["fuel"] = acc["fuel"]  # litres over the slot, not a mean
-    m.update(t_end=t, t_mean=t_mean / n_sub, flow=flow_acc / n_sub, soc=soc, pdg=pdg, disc=discomfort)
+    m.update(t_end=t, t_mean=t_mean / n_sub, flow=flow_acc / n_sub, soc=soc, pdg=pdg, disc=discomfort, w_end=w)
     return m

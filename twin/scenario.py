@@ -24,6 +24,7 @@ from .params import (
     DieselParams,
     GridParams,
     HvacParams,
+    MoistureParams,
     ParameterError,
     PlantParams,
     PvParams,
@@ -409,6 +410,11 @@ def scenario_from_dict(data: dict, *, name: str = "custom", source: str = "") ->
     pv = _dataclass_from(top.sub("pv"), PvParams)
     battery = _dataclass_from(top.sub("battery"), BatteryParams)
     diesel = _dataclass_from(top.sub("diesel"), DieselParams)
+    mt = top.sub("moisture")
+    enabled = mt.get("enabled", False)
+    if not isinstance(enabled, bool):
+        raise mt.error("enabled", "true or false", enabled)
+    moisture = _dataclass_from(mt, MoistureParams)
 
     gt = top.sub("grid")
     outages = []
@@ -433,7 +439,8 @@ def scenario_from_dict(data: dict, *, name: str = "custom", source: str = "") ->
     pt.finish()
     try:
         params = PlantParams(building=building, hvac=hvac, pv=pv, battery=battery, diesel=diesel, grid=grid,
-                             base_load_kw=float(base_load), slot_s=int(slot_s), substep_s=int(substep_s))
+                             moisture=moisture if enabled else None, base_load_kw=float(base_load), slot_s=int(slot_s),
+                             substep_s=int(substep_s))
     except ParameterError as e:
         raise ScenarioError(f"scenario {name!r}: {e}") from None
 

@@ -15,6 +15,7 @@ import numpy as np
 
 from .forecast import Forecast, Forecaster
 from .interface import Observation, Setpoints
+from .moisture import relative_humidity
 from .plant import Command, PlantState, SlotResult, step_slot
 from .scenario import Scenario
 from .trajectory import Trajectory, TrajectoryRecorder
@@ -61,6 +62,9 @@ def observation_of(world: World, params, date: dt.date, slot: int, state: PlantS
         pv_kw=prev("pv_available_kw"), hvac_kw=prev("hvac_kw"), non_hvac_kw=prev("non_hvac_kw"),
         battery_kw=prev("battery_kw"), grid_import_kw=prev("grid_import_kw"), grid_export_kw=prev("grid_export_kw"),
         flow_kg_s=None if last is None else last.flow_kg_s[b].copy(),
+        zone_humidity_kg_kg=None if state.zone_humidity_kg_kg is None else state.zone_humidity_kg_kg[b].copy(),
+        outdoor_humidity_kg_kg=(float(day.outdoor_humidity_kg_kg[slot * params.substeps])
+                                if params.moisture is not None else None),
     )
 
 
@@ -130,6 +134,8 @@ class Simulator:
             "date": date.isoformat(), "slot": k, "index": self.index,
             "time_h": self.index * self.params.slot_s / 3600.0,
             "outdoor_c": float(inputs.outdoor_c[0].mean()),
+            "outdoor_humidity_kg_kg": float(inputs.outdoor_humidity_kg_kg[0].mean()),
+            "ventilation_need_kg_s": float(inputs.ventilation_kg_s[0].mean()),
             "ghi_w_m2": float(day.ghi_w_m2[k * self.params.substeps:(k + 1) * self.params.substeps].mean()),
             "comfort_lower_c": float(day.comfort_lower_c[k]), "comfort_upper_c": float(day.comfort_upper_c[k]),
             "occupied": bool(day.occupied[k]),
@@ -140,6 +146,10 @@ class Simulator:
         }
         for name, val in res.as_dict().items():
             row[name] = val[0]
+        mo = self.params.moisture
+        row["zone_relative_humidity"] = (np.full(self.params.n_zones, np.nan) if mo is None else
+                                         relative_humidity(res.zone_temperature_c[0], res.zone_humidity_kg_kg[0],
+                                                           mo.pressure_pa))
         for name, val in (extra or {}).items():
             row[name] = val
         self.recorder.append(row)

@@ -62,6 +62,18 @@ Outdoor temperature
    night, whose late evening dips below it (by up to about 2 K). The monthly means of the daily extremes
    are unaffected within the tested 0.5 K.
 
+Outdoor humidity
+----------------
+1. The month's normal humidity ratio ``W_m`` is the humidity ratio of air at the normals' mean temperature
+   ``t_mean_c`` and mean relative humidity ``rh_mean_pct`` (``twin.moisture``, the standard atmosphere),
+   interpolated to each day like the temperature normals (monthly means reproduced).
+2. A day-to-day factor ``exp(s z_d - s^2 / 2)``, ``z_d`` a stationary AR(1) standard normal sequence
+   (:data:`HUMIDITY_ANOMALY_RHO`, ``s`` = :data:`HUMIDITY_ANOMALY_STD`), so the month's mean is kept: the
+   day's humidity ratio ``W_d``. A dew point that moves by about 1.3 K rms from day to day.
+3. Within the day the humidity ratio (the dew point) is constant, as it nearly is in a humid climate
+   while the temperature swings, except that air holds no more than saturation: ``W(t) = min(W_d,
+   W_sat(T(t)))`` (humid nights reach 100 %).
+
 Note: the ASHRAE shape's 24-hour mean is ``Tmax - 0.536 (Tmax - Tmin)`` (mean of f = 0.53625 for both the
 table and its PCHIP interpolant), about 0.4 K (0.036 x the daily range) *below* the ``(Tmax + Tmin) / 2``
 that the normals' ``t_mean_c`` column holds. The generated daily mean temperature is therefore that much
@@ -100,6 +112,7 @@ import scipy.stats
 from scipy.interpolate import PchipInterpolator
 
 from twin import _data
+from twin.moisture import humidity_ratio_at_rh_kg_kg, saturation_humidity_ratio_kg_kg
 
 __all__ = [
     "Site",
@@ -107,6 +120,7 @@ __all__ = [
     "kolkata_weather",
     "paper_day_weather",
     "solar_time_offset_min",
+    "monthly_humidity_ratio_kg_kg",
     "CLEARSKY_INDEX_CONCENTRATION_DRY",
     "CLEARSKY_INDEX_CONCENTRATION_MONSOON",
     "MONSOON_MONTHS",
@@ -115,6 +129,8 @@ __all__ = [
     "TEMPERATURE_ANOMALY_RHO",
     "TEMPERATURE_ANOMALY_STD_K",
     "RANGE_SENSITIVITY",
+    "HUMIDITY_ANOMALY_RHO",
+    "HUMIDITY_ANOMALY_STD",
 ]
 
 DAY_S = 86400
@@ -144,8 +160,16 @@ TEMPERATURE_ANOMALY_STD_K = 1.2
 RANGE_SENSITIVITY = 0.5
 """Relative change of the daily temperature range per relative change of the clear-sky index. [-]"""
 
+HUMIDITY_ANOMALY_RHO = 0.7
+"""Lag-one-day correlation of the daily humidity-ratio anomaly (SYNTHETIC: chosen like the temperature's). [-]"""
+
+HUMIDITY_ANOMALY_STD = 0.08
+"""Standard deviation of the log of the daily humidity ratio about the month's normal (about 1.3 K of dew
+point; SYNTHETIC: chosen). [-]"""
+
 _STREAM_CLEARSKY_INDEX = 1
 _STREAM_TEMPERATURE = 2
+_STREAM_HUMIDITY = 3
 _PANDAS_YEARS = (1678, 2261)
 
 
@@ -187,6 +211,7 @@ class Site:
 
 _ARRAY_FIELDS = (
     "outdoor_temperature_c",
+    "outdoor_humidity_ratio_kg_kg",
     "ghi_w_m2",
     "dni_w_m2",
     "dhi_w_m2",
@@ -210,6 +235,8 @@ class WeatherDay:
     """Interval length. [s]"""
     outdoor_temperature_c: np.ndarray
     """Outdoor dry-bulb temperature. [C]"""
+    outdoor_humidity_ratio_kg_kg: np.ndarray
+    """Outdoor humidity ratio. [kg/kg]"""
     ghi_w_m2: np.ndarray
     """Global horizontal irradiance. [W/m2]"""
     dni_w_m2: np.ndarray
@@ -409,12 +436,11 @@ def _clearsky_index_year(seed: int, year: int) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=4)
-def _mean_preserving_daily_normals(year: int) -> tuple[np.ndarray, np.ndarray]:
-    """Normal daily (Tmax, Tmin) of every day of ``year`` whose calendar-month means equal the normals.
-
-    Piecewise-linear on the circular calendar between mid-month knots; the knot values solve the 12 x 12
-    system "mean over month m of the interpolant = normal of month m".
-    """
+def _mean_preserving_weights(year: int) -> tuple[np.ndarray, np.ndarray]:
+    """(weights, system) of the mean-preserving interpolation of monthly values to the days of ``year``:
+    daily = weights @ solve(system, monthly). Piecewise-linear on the circular calendar between mid-month
+    knots; the knot values solve the 12 x 12 system "mean over month m of the interpolant = value of month
+    m"."""
     n = _days_in_year(year)
     months = _month_of_day(year)
     starts = np.array([np.argmax(months == m) for m in range(1, 13)], dtype=float)
@@ -429,12 +455,38 @@ def _mean_preserving_daily_normals(year: int) -> tuple[np.ndarray, np.ndarray]:
         weights[:, j] = np.interp(day_mid, ext_knots, np.concatenate([[unit[-1]], unit, [unit[0]]]))
     month_mean = np.zeros((12, n))
     month_mean[months - 1, np.arange(n)] = 1.0 / lengths[months - 1]
-    system = month_mean @ weights
-    tmax = weights @ np.linalg.solve(system, _monthly_column("t_max_c"))
-    tmin = weights @ np.linalg.solve(system, _monthly_column("t_min_c"))
-    tmax.setflags(write=False)
-    tmin.setflags(write=False)
-    return tmax, tmin
+    return weights, month_mean @ weights
+
+
+def _mean_preserving_daily(year: int, monthly: np.ndarray) -> np.ndarray:
+    """Daily values of ``year`` whose calendar-month means equal ``monthly`` (12 values)."""
+    weights, system = _mean_preserving_weights(year)
+    out = weights @ np.linalg.solve(system, np.asarray(monthly, float))
+    out.setflags(write=False)
+    return out
+
+
+@functools.lru_cache(maxsize=4)
+def _mean_preserving_daily_normals(year: int) -> tuple[np.ndarray, np.ndarray]:
+    """Normal daily (Tmax, Tmin) of every day of ``year`` whose calendar-month means equal the normals."""
+    return (_mean_preserving_daily(year, _monthly_column("t_max_c")),
+            _mean_preserving_daily(year, _monthly_column("t_min_c")))
+
+
+def monthly_humidity_ratio_kg_kg() -> np.ndarray:
+    """The months' normal humidity ratio: air at the normals' mean temperature and mean relative
+    humidity, at the standard atmosphere. [kg/kg], (12,)"""
+    return np.asarray(humidity_ratio_at_rh_kg_kg(_monthly_column("t_mean_c"), _monthly_column("rh_mean_pct") / 100.0))
+
+
+@functools.lru_cache(maxsize=64)
+def _daily_humidity_ratio_year(seed: int, year: int) -> np.ndarray:
+    """The day's humidity ratio W_d of every day of ``year`` (before the saturation cap). [kg/kg]"""
+    normal = _mean_preserving_daily(year, monthly_humidity_ratio_kg_kg())
+    z = np.asarray(_ar1_year(seed, year, _STREAM_HUMIDITY, HUMIDITY_ANOMALY_RHO))
+    out = normal * np.exp(HUMIDITY_ANOMALY_STD * z - 0.5 * HUMIDITY_ANOMALY_STD**2)
+    out.setflags(write=False)
+    return out
 
 
 @functools.lru_cache(maxsize=64)
@@ -581,10 +633,13 @@ def _synthetic_day(date: datetime.date, seed: int, site: Site, step_s: int) -> W
     dni = np.where(daylight, split["dni"], 0.0)
     dhi = np.where(daylight, split["dhi"], 0.0)
     temperature = _diurnal_temperature_c(date, site, step_s, seed)
+    humidity = np.minimum(_daily_humidity_ratio_year(seed, date.year)[day],
+                          saturation_humidity_ratio_kg_kg(temperature))
     return WeatherDay(
         date=date,
         step_s=step_s,
         outdoor_temperature_c=temperature,
+        outdoor_humidity_ratio_kg_kg=humidity,
         ghi_w_m2=np.where(daylight, ghi, 0.0),
         dni_w_m2=dni,
         dhi_w_m2=dhi,
@@ -642,7 +697,8 @@ def paper_day_weather(dates, *, site: Site = Site(), step_s: int = 300, seed: in
     The temperature is the paper's 5-minute profile (``paper_day_outdoor_temperature_5min.csv``, the same
     for every date): block means when ``step_s`` is a multiple of 300 s, otherwise the 5-minute values are
     interpolated linearly (periodically, between interval midpoints) to 1-minute resolution and averaged
-    over each interval. The irradiance is :func:`kolkata_weather`'s for that date and seed.
+    over each interval. The irradiance is :func:`kolkata_weather`'s for that date and seed, and so is the
+    outdoor humidity ratio (capped at saturation at the paper's temperature).
 
     Parameters
     ----------
@@ -666,6 +722,8 @@ def paper_day_weather(dates, *, site: Site = Site(), step_s: int = 300, seed: in
     temperature = _paper_temperature_c(step_s)
     source = f"paper-day (temperature: paper; irradiance: kolkata-synthetic, seed {seed})"
     return [
-        dataclasses.replace(day, outdoor_temperature_c=temperature, source=source)
+        dataclasses.replace(day, outdoor_temperature_c=temperature, source=source,
+                            outdoor_humidity_ratio_kg_kg=np.minimum(day.outdoor_humidity_ratio_kg_kg,
+                                                                    saturation_humidity_ratio_kg_kg(temperature)))
         for day in kolkata_weather(dates, seed=seed, site=site, step_s=step_s)
     ]

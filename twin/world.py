@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .hvac import ventilation_kg_s
 from .occupancy import internal_loads
 from .plant import SlotInputs
 from .prices import price_profile_rs_per_kwh
@@ -29,10 +30,14 @@ class DayExogenous:
 
     date: dt.date
     outdoor_c: np.ndarray              # (N,) [C]
+    outdoor_humidity_kg_kg: np.ndarray  # (N,) humidity ratio [kg/kg]
     ghi_w_m2: np.ndarray               # (N,) [W/m2]
     solar_gains_kw: np.ndarray         # (N, n) [kW]
     internal_gains_kw: np.ndarray      # (N, n) realised [kW]
     internal_gains_nominal_kw: np.ndarray  # (N, n) the schedule a controller may know [kW]
+    latent_gains_kw: np.ndarray        # (N, n) occupants' latent heat, realised [kW]
+    latent_gains_nominal_kw: np.ndarray  # (N, n) the schedule's [kW]
+    ventilation_kg_s: np.ndarray       # (N,) outdoor air the occupants need (the nominal schedule) [kg/s]
     non_hvac_kw: np.ndarray            # (N,) realised [kW]
     non_hvac_nominal_kw: np.ndarray    # (N,) [kW]
     pv_available_kw: np.ndarray        # (N,) [kW]
@@ -118,9 +123,12 @@ class World:
                              temperature_coefficient_per_k=p.pv.temperature_coefficient_per_k, noct_c=p.pv.noct_c)
         else:  # a site without PV
             pv = np.zeros_like(poa)
-        gains, occ, nh = internal_loads(date, hours, bld.floor_area_m2, sc.loads, p.base_load_kw, realised=True)
-        gains_nom, _, nh_nom = internal_loads(date, hours, bld.floor_area_m2, sc.loads, p.base_load_kw,
-                                              realised=False)
+        gains, occ, nh, latent = internal_loads(date, hours, bld.floor_area_m2, sc.loads, p.base_load_kw,
+                                                realised=True)
+        gains_nom, _, nh_nom, latent_nom = internal_loads(date, hours, bld.floor_area_m2, sc.loads, p.base_load_kw,
+                                                 realised=False)
+        area = float(bld.floor_area_m2.sum())
+        vent = ventilation_kg_s(sc.loads.people_per_m2 * area * occ, area, occ, p.hvac)
         flat = sc.price.flat_rs_per_kwh if sc.price.source == "flat" else None
         price = price_profile_rs_per_kwh(sc.price.source, [date], slot_s=p.slot_s, seed=sc.price.seed,
                                          flat_rs_per_kwh=flat)[0]
@@ -135,8 +143,12 @@ class World:
         lo = np.where(occupied, sc.comfort.occupied_c[0], sc.comfort.unoccupied_c[0])
         hi = np.where(occupied, sc.comfort.occupied_c[1], sc.comfort.unoccupied_c[1])
         return DayExogenous(
-            date=date, outdoor_c=outdoor, ghi_w_m2=ghi, solar_gains_kw=sol, internal_gains_kw=gains,
-            internal_gains_nominal_kw=gains_nom, non_hvac_kw=nh, non_hvac_nominal_kw=nh_nom,
+            date=date, outdoor_c=outdoor,
+            outdoor_humidity_kg_kg=np.asarray(weather.outdoor_humidity_ratio_kg_kg, float),
+            ghi_w_m2=ghi, solar_gains_kw=sol, internal_gains_kw=gains,
+            internal_gains_nominal_kw=gains_nom, latent_gains_kw=latent,
+            latent_gains_nominal_kw=latent_nom, ventilation_kg_s=vent,
+            non_hvac_kw=nh, non_hvac_nominal_kw=nh_nom,
             pv_available_kw=pv, occupancy=occ, price_rs_per_kwh=price,
             sell_price_rs_per_kwh=price * p.grid.sell_price_ratio, grid_available=grid_ok,
             occupied=occupied, comfort_lower_c=lo.astype(float), comfort_upper_c=hi.astype(float),
@@ -159,12 +171,16 @@ class World:
             grid_available=np.array([d.grid_available[k] for d, k in zip(days, slots, strict=True)]),
             comfort_lower_c=np.array([d.comfort_lower_c[k] for d, k in zip(days, slots, strict=True)]),
             comfort_upper_c=np.array([d.comfort_upper_c[k] for d, k in zip(days, slots, strict=True)]),
+            outdoor_humidity_kg_kg=np.stack([d.outdoor_humidity_kg_kg[q] for d, q in zip(days, sl, strict=True)]),
+            latent_gains_kw=np.stack([d.latent_gains_kw[q] for d, q in zip(days, sl, strict=True)]),
+            ventilation_kg_s=np.stack([d.ventilation_kg_s[q] for d, q in zip(days, sl, strict=True)]),
         )
 
     def horizon(self, date: dt.date, slot: int, horizon: int) -> dict[str, np.ndarray]:
         """The true slot-mean series over ``horizon`` slots from (``date``, ``slot``), across midnight.
 
-        Keys: outdoor_c, ghi_w_m2, pv_kw, solar_gains_kw (H, n), internal_gains_kw (H, n) realised,
+        Keys: outdoor_c, outdoor_humidity_kg_kg, ventilation_kg_s, ghi_w_m2, pv_kw, solar_gains_kw (H, n),
+        internal_gains_kw (H, n) realised, latent_gains_kw (H, n) realised, latent_gains_nominal_kw (H, n),
         internal_gains_nominal_kw, non_hvac_kw, non_hvac_nominal_kw, price_rs_per_kwh,
         sell_price_rs_per_kwh, grid_available, occupied, comfort_lower_c, comfort_upper_c.
         """
@@ -181,6 +197,10 @@ class World:
 
             for key, val in (
                 ("outdoor_c", sub_mean(day.outdoor_c)), ("ghi_w_m2", sub_mean(day.ghi_w_m2)),
+                ("outdoor_humidity_kg_kg", sub_mean(day.outdoor_humidity_kg_kg)),
+                ("ventilation_kg_s", sub_mean(day.ventilation_kg_s)),
+                ("latent_gains_kw", sub_mean(day.latent_gains_kw)),
+                ("latent_gains_nominal_kw", sub_mean(day.latent_gains_nominal_kw)),
                 ("pv_kw", sub_mean(day.pv_available_kw)), ("solar_gains_kw", sub_mean(day.solar_gains_kw)),
                 ("internal_gains_kw", sub_mean(day.internal_gains_kw)),
                 ("internal_gains_nominal_kw", sub_mean(day.internal_gains_nominal_kw)),

@@ -2,19 +2,21 @@
 
 Zone balance (the zone air lumped with its furniture and structure)::
 
-    C_i dT_i/dt = ua_i (T_out - T_i) + sum_j ua_ij (T_j - T_i) + mdot_i c_p (T_c - T_i) + Q_i
+    C_i dT_i/dt = ua_i (T_out - T_i) + ua_g,i (T_g - T_i) + sum_j ua_ij (T_j - T_i) + mdot_i c_p (T_c - T_i) + Q_i
 
-with Q_i the internal and solar gains [kW] (plus, for an estimator or an MPC, an unmeasured disturbance).
-In matrix form C dT/dt = -K T + ua T_out + Q + c_p mdot (T_c - T), K the conductance matrix.
+with ua_i the walls, windows, roof and infiltration to outdoors, ua_g,i a ground-coupled floor (to the
+ground temperature T_g, a constant), Q_i the internal and solar gains [kW] (plus, for an estimator or an
+MPC, an unmeasured disturbance).
+In matrix form C dT/dt = -K T + ua T_out + ua_g T_g + Q + c_p mdot (T_c - T), K the conductance matrix.
 
 Two exact discretisations, one for each kind of consumer:
 
 - **Airflow held** (the plant, the Kalman filter): for airflows and inputs constant over a step,
   T+ = Phi T + Gamma b, Phi = exp(A dt), Gamma = dt phi_1(A dt), A = -C^-1 (K + diag(c_p mdot)),
-  b = C^-1 (ua T_out + c_p mdot T_c + Q) (:func:`zone_transition`, :func:`zone_input_k_s`).
+  b = C^-1 (ua T_out + ua_g T_g + c_p mdot T_c + Q) (:func:`zone_transition`, :func:`zone_input_k_s`).
 - **Cooling power held** (the MPC family): with the zone cooling Q_cool,i = c_p mdot_i (T_i - T_c) as the
   input instead of the airflow, the network is linear and time-invariant:
-  T+ = Phi0 T + B0 (ua T_out + Q - Q_cool), Phi0 = exp(-C^-1 K dt), B0 = dt phi_1(-C^-1 K dt) C^-1
+  T+ = Phi0 T + B0 (ua T_out + ua_g T_g + Q - Q_cool), Phi0 = exp(-C^-1 K dt), B0 = dt phi_1(-C^-1 K dt) C^-1
   (:func:`cooling_input_form`). It is exact for a cooling power held over the step; the plant holds
   the airflow instead, so the cooling it delivers drifts with the zone temperature within the step. The
   difference is the MPC's one modelling approximation on the zone side (tested against the plant).
@@ -25,6 +27,7 @@ so the step is stable and accurate for any airflow and any capacitance (no step-
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -100,6 +103,12 @@ class BuildingParams:
     """Solar absorptance of the roof. [-]"""
     infiltration_ach: float = 0.5
     """Outdoor-air infiltration. [1/h]"""
+    floor_u_w_m2k: float = 0.0
+    """U-value of a ground-coupled floor under every zone (floor area; the equivalent U of ISO 13370 for a
+    slab on the ground); 0 for an adiabatic floor. [W/(m2 K)]"""
+    ground_temperature_c: float = 27.0
+    """Temperature on the ground side of the floor: the annual mean outdoor temperature (the steady
+    state of ISO 13370). [C]"""
     thermal_mass_class: str = "medium"
     """ISO 13790 thermal-mass class (very-light, light, medium, heavy, very-heavy)."""
     extra_capacitance_kj_k: tuple[float, ...] | None = None
@@ -115,7 +124,9 @@ class BuildingParams:
         positive(self, "zone_volume_m3", "zone_height_m", "air_density_kg_m3", "air_cp_kj_kg_k",
                   "h_outside_w_m2k")
         positive(self, "u_exterior_w_m2k", "u_interior_w_m2k", "u_window_w_m2k", "roof_u_w_m2k",
-                  "infiltration_ach", strict=False)
+                  "infiltration_ach", "floor_u_w_m2k", strict=False)
+        check(math.isfinite(self.ground_temperature_c) and -30.0 <= self.ground_temperature_c <= 50.0, "building",
+              "ground_temperature_c", "in [-30, 50] C", self.ground_temperature_c)
         fraction(self, "window_to_wall_ratio", "window_shgc", "wall_solar_absorptance",
                   "roof_solar_absorptance")
         check(self.thermal_mass_class in THERMAL_MASS_CLASSES_KJ_M2K, "building", "thermal_mass_class",
@@ -164,6 +175,16 @@ class BuildingParams:
         return np.array([float(w[2]) for w in self.exterior_walls], float)
 
     @cached_property
+    def zone_air_mass_kg(self) -> np.ndarray:
+        """Mass of each zone's air, rho V. [kg]"""
+        return self.air_density_kg_m3 * np.asarray(self.zone_volume_m3, float)
+
+    @cached_property
+    def infiltration_kg_s(self) -> np.ndarray:
+        """Outdoor air leaking into each zone (and as much leaving it), ACH / 3600 x rho V. [kg/s]"""
+        return self.infiltration_ach / 3600.0 * self.zone_air_mass_kg
+
+    @cached_property
     def ua_exterior_kw_k(self) -> np.ndarray:
         """Conductance from each zone to outdoors: opaque walls, windows, roof, infiltration. [kW/K]"""
         n = self.n_zones
@@ -172,10 +193,12 @@ class BuildingParams:
         opaque = gross * (1.0 - self.window_to_wall_ratio)
         np.add.at(ua, self.wall_zone, opaque * self.u_exterior_w_m2k + self.window_area_m2 * self.u_window_w_m2k)
         ua += self.floor_area_m2 * self.roof_u_w_m2k
-        ua_w = ua
-        infiltration_w = (self.infiltration_ach / 3600.0 * np.asarray(self.zone_volume_m3, float)
-                          * self.air_density_kg_m3 * self.air_cp_kj_kg_k * 1000.0)
-        return (ua_w + infiltration_w) / 1000.0
+        return ua / 1000.0 + self.infiltration_kg_s * self.air_cp_kj_kg_k
+
+    @cached_property
+    def ua_ground_kw_k(self) -> np.ndarray:
+        """Conductance from each zone to the ground through its floor. [kW/K]"""
+        return self.floor_area_m2 * self.floor_u_w_m2k / 1000.0
 
     @cached_property
     def ua_interior_kw_k(self) -> np.ndarray:
@@ -189,10 +212,10 @@ class BuildingParams:
 
     @cached_property
     def conductance_kw_k(self) -> np.ndarray:
-        """Conductance matrix K of the network, C dT/dt = -K T + ua_ext T_out + ...: the Laplacian of
-        the interior walls plus the exterior conductances on the diagonal. [kW/K]"""
+        """Conductance matrix K of the network, C dT/dt = -K T + ua_ext T_out + ua_g T_g + ...: the Laplacian
+        of the interior walls plus the exterior and ground conductances on the diagonal. [kW/K]"""
         u = self.ua_interior_kw_k
-        return np.diag(self.ua_exterior_kw_k + u.sum(axis=1)) - u
+        return np.diag(self.ua_exterior_kw_k + self.ua_ground_kw_k + u.sum(axis=1)) - u
 
     @cached_property
     def time_constant_h(self) -> np.ndarray:
@@ -239,12 +262,13 @@ def expm_phi1(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def heat_input_kw(outdoor_c, gains_kw, building: BuildingParams):
-    """Heat reaching each zone from outdoors and from the gains: ua T_out + Q. [kW]
+    """Heat reaching each zone from outdoors, the ground and the gains: ua T_out + ua_g T_g + Q. [kW]
 
     ``outdoor_c`` (..., 1) or a scalar, ``gains_kw`` (..., n); plain arithmetic, so it also builds the
     right-hand side of the MPC's zone dynamics.
     """
-    return building.ua_exterior_kw_k * outdoor_c + gains_kw
+    return (building.ua_exterior_kw_k * outdoor_c + building.ua_ground_kw_k * building.ground_temperature_c
+            + gains_kw)
 
 
 def zone_system(flow_kg_s: np.ndarray, building: BuildingParams, hvac: HvacParams) -> np.ndarray:
@@ -266,7 +290,7 @@ def zone_system(flow_kg_s: np.ndarray, building: BuildingParams, hvac: HvacParam
 
 
 def zone_input_k_s(outdoor_c, flow_kg_s, gains_kw, building: BuildingParams, hvac: HvacParams) -> np.ndarray:
-    """Input vector b of the zone network, dT/dt = A T + b: C^-1 (ua T_out + c_p mdot T_c + Q). [K/s]
+    """Input vector b of the zone network, dT/dt = A T + b: C^-1 (ua T_out + ua_g T_g + c_p mdot T_c + Q). [K/s]
 
     Parameters
     ----------
