@@ -19,7 +19,8 @@ the outdoor air share at its reference airflow), :func:`chiller_power_linear_kw`
 there: Q_cool >= 0 and no outdoor air colder than the coil in the default building) and the fan. The only
 nonlinearity left is the airflow that a cooling power needs, M = sum_i Q_cool,i / (c_p (T_i - T_c)),
 inside the fan's k_f M^2: the MPC linearises M in (Q_cool, T) at a reference plan
-(:func:`airflow_linearised_kg_s`) and the fan at a reference airflow (:func:`fan_power_tangent_kw`), and prices the fan's curvature as a proximal term (controllers/mpc.py).
+(:func:`airflow_linearised_kg_s`) and the fan at a reference airflow (:func:`fan_power_tangent_kw`), and
+prices the fan's curvature as a proximal term (controllers/mpc.py).
 """
 
 from __future__ import annotations
