@@ -22,6 +22,8 @@ __all__ = ["forecast_to_msg", "forecast_from_msg", "observation_from", "estimato
 _FORECAST_ARRAYS = ("outdoor_c", "ghi_w_m2", "pv_kw", "solar_gains_kw", "internal_gains_kw", "non_hvac_kw",
                     "price_rs_per_kwh", "sell_price_rs_per_kwh", "grid_available", "occupied", "comfort_lower_c",
                     "comfort_upper_c")
+#: forecast series a plant without a moisture model (or an older sender) leaves out
+_FORECAST_OPTIONAL = ("outdoor_humidity_kg_kg", "ventilation_kg_s", "latent_gains_kw")
 #: Observation field <- LastSlot field (means over the previous slot)
 METER_FIELDS = {"pv_kw": "pv_available_kw", "hvac_kw": "hvac_kw", "non_hvac_kw": "non_hvac_kw",
                 "battery_kw": "battery_kw", "grid_import_kw": "grid_import_kw", "grid_export_kw": "grid_export_kw"}
@@ -29,7 +31,9 @@ METER_FIELDS = {"pv_kw": "pv_available_kw", "hvac_kw": "hvac_kw", "non_hvac_kw":
 
 def forecast_to_msg(fc: Forecast, header: dict) -> ForecastMsg:
     return ForecastMsg(**header, horizon=int(fc.horizon), error=str(fc.error),
-                       **{k: np.asarray(getattr(fc, k)).tolist() for k in _FORECAST_ARRAYS})
+                       **{k: np.asarray(getattr(fc, k)).tolist() for k in _FORECAST_ARRAYS},
+                       **{k: np.asarray(getattr(fc, k)).tolist() for k in _FORECAST_OPTIONAL
+                          if getattr(fc, k) is not None})
 
 
 def forecast_from_msg(msg: ForecastMsg, horizon: int | None = None) -> Forecast:
@@ -39,6 +43,9 @@ def forecast_from_msg(msg: ForecastMsg, horizon: int | None = None) -> Forecast:
     for k in _FORECAST_ARRAYS:
         kind = bool if k in ("grid_available", "occupied") else float
         arrays[k] = np.asarray(getattr(msg, k), dtype=kind)[:h]
+    for k in _FORECAST_OPTIONAL:
+        v = getattr(msg, k)
+        arrays[k] = None if v is None else np.asarray(v, dtype=float)[:h]
     return Forecast(date=dt.date.fromisoformat(msg.date), slot=msg.slot_of_day, horizon=h, slot_s=msg.slot_s,
                     error=msg.error, **arrays)
 
@@ -84,7 +91,9 @@ def observation_from(meas: Measurement, filler: ReadingFiller | None = None, est
         sell_price_rs_per_kwh=float(meas.sell_price_rs_per_kwh), grid_available=bool(meas.grid_available),
         comfort_lower_c=float(meas.comfort_lower_c), comfort_upper_c=float(meas.comfort_upper_c),
         occupied=bool(meas.occupied), flow_kg_s=None if last is None else np.asarray(last.flow_kg_s, float),
-        disturbance_kw=disturbance, flags=flags, **meters)
+        disturbance_kw=disturbance, flags=flags,
+        zone_humidity_kg_kg=None if meas.zone_humidity_kg_kg is None else np.asarray(meas.zone_humidity_kg_kg, float),
+        outdoor_humidity_kg_kg=meas.outdoor_humidity_kg_kg, **meters)
 
 
 def estimator_input(meas: Measurement, previous: Measurement | None, previous_forecast: ForecastMsg | None) -> dict:

@@ -356,6 +356,10 @@ class Measurement(Message):
     """Meters of the previous slot; null at the first slot of a run. [-]"""
     flags: list = _f("strs", default=[])
     """Free-form tags (e.g. "replay"). [-]"""
+    zone_humidity_kg_kg: list | None = _f("zones", lo=0.0, hi=0.2, nullable=True, default=None)
+    """Zone humidity ratio readings; null where the site measures none. [kg/kg]"""
+    outdoor_humidity_kg_kg: float | None = _f("float", lo=0.0, hi=0.2, nullable=True, default=None)
+    """Outdoor humidity ratio now; null if not measured. [kg/kg]"""
 
     def _check(self, ctx):
         if self.comfort_lower_c > self.comfort_upper_c:
@@ -383,6 +387,9 @@ class ForecastMsg(Message):
     occupied: list = _f("boolseries")
     comfort_lower_c: list = _f("series", lo=-60.0, hi=90.0)
     comfort_upper_c: list = _f("series", lo=-60.0, hi=90.0)
+    outdoor_humidity_kg_kg: list | None = _f("series", lo=0.0, hi=0.2, nullable=True, default=None)
+    ventilation_kg_s: list | None = _f("series", lo=0.0, hi=1e4, nullable=True, default=None)
+    latent_gains_kw: list | None = _f("matrix", lo=0.0, hi=1e4, nullable=True, default=None)
 
 
 @dataclass

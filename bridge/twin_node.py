@@ -167,7 +167,12 @@ class _Twin:
                        grid=obs.grid_available, lo=obs.comfort_lower_c, hi=obs.comfort_upper_c, occupied=obs.occupied)
         outdoor = self.sensors.scalar(ctx["outdoor"], s.outdoor_noise_c)
         soc = self.sensors.scalar(float(st.soc[0]), s.soc_noise, 0.0, 1.0)
-        return Measurement(**self.header(index), zone_temperature_c=temps, outdoor_temperature_c=outdoor, soc=soc,
+        # humidity readings (no sensor error model): the zones' and, while the slot runs, the outdoor air's
+        humid = {} if st.zone_humidity_kg_kg is None else {"zone_humidity_kg_kg": st.zone_humidity_kg_kg[0].tolist()}
+        if obs is not None and obs.outdoor_humidity_kg_kg is not None:
+            humid["outdoor_humidity_kg_kg"] = float(obs.outdoor_humidity_kg_kg)
+        return Measurement(**self.header(index), **humid, zone_temperature_c=temps, outdoor_temperature_c=outdoor,
+                           soc=soc,
                            dg_power_kw=float(st.dg_power_kw[0]), price_rs_per_kwh=float(ctx["price"]),
                            sell_price_rs_per_kwh=float(ctx["sell"]), grid_available=bool(ctx["grid"]),
                            comfort_lower_c=float(ctx["lo"]), comfort_upper_c=float(ctx["hi"]),
