@@ -52,6 +52,8 @@ V01 = {"building": {"file": "paper_7zone.toml"},
        "hvac": {"max_flow_kg_s": [0.36, 0.45, 0.63, 0.864, 0.63, 0.45, 0.36], "fan_coefficient_kw_s2_kg2": 0.30,
                 "ventilation_l_s_per_person": 0.0, "ventilation_l_s_per_m2": 0.0},
        "moisture": {"enabled": False}}
+#: The default building with the moisture model off: what the latent load adds
+NO_LATENT = {"moisture": {"enabled": False}}
 
 
 class IdealThermostat(Controller):
@@ -152,10 +154,13 @@ def main() -> None:
                         format="%(message)s")
     logging.getLogger("controllers.mpc").setLevel(logging.ERROR)
     t0 = time.perf_counter()
-    runs = [("kolkata-summer", None, "v0.2"), ("kolkata-monsoon", None, "v0.2"), ("kolkata-summer", V01, "v0.1")]
+    runs = [("kolkata-summer", None, "v0.2", ("ideal", "rule", "mpc")),
+            ("kolkata-monsoon", None, "v0.2", ("ideal", "rule", "mpc")),
+            ("kolkata-monsoon", NO_LATENT, "v0.2 sensible only", ("mpc",)),
+            ("kolkata-summer", V01, "v0.1", ("ideal", "rule", "mpc"))]
     rows = []
-    for scenario, over, label in runs:
-        for ctrl in ("ideal", "rule", "mpc"):
+    for scenario, over, label, controllers in runs:
+        for ctrl in controllers:
             log.info("loads: %s (%s building), %s ... %.0f s", scenario, label, ctrl, time.perf_counter() - t0)
             rows.append({"scenario": scenario, "building": label, "controller": ctrl,
                          **loads(scenario, ctrl, args.days, over)})
@@ -168,10 +173,10 @@ def main() -> None:
         lo, hi = REFERENCE_SENSIBLE_PEAK_W_M2
         print(f"Coil loads per m2 of floor, first {args.days} test days (reference: peak sensible {lo:.0f}-{hi:.0f} "
               "W/m2, offices in a hot climate)")
-        print(f"{'scenario':16} {'bldg':5} {'ctrl':6} {'sens peak':>9} {'at':>16} {'sens mean':>9} {'lat peak':>8} "
+        print(f"{'scenario':16} {'building':18} {'ctrl':6} {'sens peak':>9} {'at':>16} {'sens mean':>9} {'lat peak':>8} "
               f"{'lat mean':>8} {'lat share':>9} {'T max occ':>9} {'HVAC kWh':>8} {'cost Rs':>8} {'tdis Kh':>7}")
         for r in rows:
-            print(f"{r['scenario']:16} {r['building']:5} {r['controller']:6} {r['sensible_peak_w_m2']:9.1f} "
+            print(f"{r['scenario']:16} {r['building']:18} {r['controller']:6} {r['sensible_peak_w_m2']:9.1f} "
                   f"{r['sensible_peak_at']:>16} {r['sensible_mean_w_m2']:9.1f} {r['latent_peak_w_m2']:8.1f} "
                   f"{r['latent_mean_w_m2']:8.1f} {100 * r['latent_share']:8.0f}% {r['zone_max_occupied_c']:9.2f} "
                   f"{r['hvac_kwh']:8.1f} {r['total_cost_rs']:8.1f} {r['tdis_kh']:7.2f}")
@@ -190,7 +195,8 @@ def main() -> None:
 
     out = {}
     for r in rows:
-        key = f"{r['scenario'].removeprefix('kolkata-')}_{r['building'].replace('.', '')}_{r['controller']}"
+        tag = r["building"].replace(".", "").replace(" sensible only", "_no_latent")
+        key = f"{r['scenario'].removeprefix('kolkata-')}_{tag}_{r['controller']}"
         for name in ("sensible_peak_w_m2", "sensible_mean_w_m2", "latent_peak_w_m2", "latent_mean_w_m2",
                      "zone_max_occupied_c", "hvac_kwh", "total_cost_rs", "tdis_kh"):
             out[f"{key}_{name}"] = round(r[name], 3)
