@@ -3,6 +3,7 @@ humidity step against an ODE solver, the water balance, the steady state by hand
 the MPC's latent load against the plant on monsoon days (the weather's humidity: tests/test_weather.py)."""
 
 import dataclasses
+import datetime as dt
 
 import numpy as np
 import pytest
@@ -153,3 +154,20 @@ def test_mpc_latent_load_prediction_matches_the_plant_on_monsoon_days():
     assert np.all(np.abs(pred - real) < 0.1 * real + 0.05)
     chil_pred, chil = tr["ctrl_chiller_pred_kw"][occ], tr["hvac_chiller_kw"][occ]
     assert np.abs(chil_pred - chil).mean() < 0.02 * chil.mean()
+
+
+def test_world_gives_the_occupants_moisture_and_the_ventilation_by_hand(summer):
+    """A weekday noon, fully occupied: 0.1 person/m2 at 55 W latent per zone, and 62.1's 2.5 L/s per person +
+    0.3 L/s per m2 at 1.2 kg/m3 for the 277.3 m2 (0.55 L/s per m2, 0.183 kg/s); a Sunday at 5 % occupancy."""
+    from twin.world import World
+
+    world = World(summer)
+    area = np.array([80, 100, 140, 192, 140, 100, 80]) / 3.0
+    monday = world.day(dt.date(2024, 5, 20))
+    noon = 12 * 12  # the 5-minute sub-step 12:00-12:05
+    assert_allclose(monday.latent_gains_nominal_kw[noon], 0.1 * 55.0 * area / 1000.0, rtol=1e-12)
+    assert_allclose(monday.ventilation_kg_s[noon], 0.55 * area.sum() * 1.2e-3, rtol=1e-12)
+    sunday = world.day(dt.date(2024, 5, 19))
+    assert_allclose(sunday.ventilation_kg_s[noon], 0.05 * 0.55 * area.sum() * 1.2e-3, rtol=1e-12)
+    # the realised day's latent gains carry the day's random occupancy factors, the forecast does not
+    assert not np.allclose(monday.latent_gains_kw[noon], monday.latent_gains_nominal_kw[noon])
