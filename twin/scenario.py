@@ -36,6 +36,7 @@ from .params import (
     DieselParams,
     GridParams,
     HvacParams,
+    MoistureParams,
     ParameterError,
     PlantParams,
     PvParams,
@@ -434,6 +435,7 @@ def schema() -> _Schema:
         "pv": _table("pv", PvParams),
         "battery": _table("battery", BatteryParams),
         "diesel": _table("diesel", DieselParams),
+        "moisture": _table("moisture", MoistureParams, extra={"enabled": bool}),
         "grid": _table("grid", GridParams, extra={"outages": Annotated[list[OutageTable], Meta(max_length=10_000)]}),
         "time": TimeTable,
         "plant": PlantTable,
@@ -590,6 +592,9 @@ def scenario_from_dict(data: dict, *, name: str = "custom", source: str = "", bu
     pv = _build(PvParams, _given(t.pv), name, "[pv]")
     battery = _build(BatteryParams, _given(t.battery), name, "[battery]")
     diesel = _build(DieselParams, _given(t.diesel), name, "[diesel]")
+    moisture_given = _given(t.moisture)
+    enabled = moisture_given.pop("enabled", False)
+    moisture = _build(MoistureParams, moisture_given, name, "[moisture]")
 
     grid_given = _given(t.grid)
     outages = []
@@ -608,7 +613,7 @@ def scenario_from_dict(data: dict, *, name: str = "custom", source: str = "", bu
 
     plant = {**_given(t.time), **_given(t.plant)}
     params = _build(PlantParams, dict(building=building, hvac=hvac, pv=pv, battery=battery, diesel=diesel, grid=grid,
-                                      **plant), name, "[plant]")
+                                      moisture=moisture if enabled else None, **plant), name, "[plant]")
 
     loads = _build(LoadParams, _given(t.loads), name, "[loads]")
     comfort = _build(ComfortParams, _given(t.comfort), name, "[comfort]")
