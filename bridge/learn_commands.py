@@ -26,7 +26,7 @@ def _summary_public(s: dict) -> dict:
 def cmd_train(args) -> int:
     over = {"num_envs": args.num_envs, "task_layout": args.layout, "task_features": args.features,
             "task_reward": args.reward, "task_comfort_weight_rs_per_kh": args.comfort_weight,
-            "validation_days": args.validation_days}
+            "validation": False if args.no_validation else None}
     s = run_train(args.agent, args.scenario, args.episodes, args.seed, args.out, args.preset, args.algo,
                   progress=not args.json, test_days=args.test_days, **over)
     pub = _summary_public(s)
@@ -135,7 +135,8 @@ def add_subcommands(sub, add_controller_args) -> None:
     s.add_argument("--features", choices=["paper", "rich"], help="state features")
     s.add_argument("--reward", choices=["paper", "env"], help="reward definition")
     s.add_argument("--comfort-weight", type=float, help="W in the env reward [Rs/(K h)]")
-    s.add_argument("--validation-days", type=int, help="training days held out for model selection")
+    s.add_argument("--no-validation", action="store_true",
+                   help="keep the last actor instead of the best on the scenario's validation days")
     s.add_argument("--test-days", type=int, help="test days to report at the end (default all, 0 none)")
     s.add_argument("--ship", action="store_true",
                    help="copy the selected checkpoint into controllers/checkpoints/<scenario>/<agent>/ with its KPIs")

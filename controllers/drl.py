@@ -3,11 +3,11 @@
 tunes the paper's kWh eMPC; ``combo-priced`` is the same with the eMPC's energy term priced.
 
 Each loads a checkpoint folder - ``actor.pt`` (a torch state dict) and ``config.json`` (algorithm,
-hyperparameters and the task: state, action and reward definitions) - and acts with the actor,
-deterministically (no exploration noise), on the same state the agent was trained on
-(``controllers/mdp.py``). Without ``checkpoint=`` the one shipped for the scenario in
-``controllers/checkpoints/<scenario>/<agent>/`` is used, falling back to the default scenario's (with a
-log line) when none was trained for it.
+hyperparameters and the task: the environment's options it was trained on) - and acts with the actor,
+deterministically (no exploration noise), through :class:`controllers.policy.EnvPolicy`: the observation
+the environment would give, the action map the environment applies (``twin/tasks.py``). Without
+``checkpoint=`` the one shipped for the scenario in ``controllers/checkpoints/<scenario>/<agent>/`` is
+used, falling back to the default scenario's (with a log line) when none was trained for it.
 """
 
 from __future__ import annotations
@@ -20,14 +20,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from twin.forecast import Forecast
-from twin.interface import Observation, Setpoints
+from twin.tasks import STATE_VERSION, TaskConfig
 
-from .base import Controller
-from .mdp import FORECAST_HOURS, STATE_VERSION, TaskConfig, make_task
+from .policy import EnvPolicy
 
 __all__ = ["LearnedSupervisor", "DdpgController", "Td3Controller", "ComboController", "ComboPricedController",
-           "CHECKPOINTS", "load_actor", "shipped_checkpoint"]
+           "CHECKPOINTS", "load_actor", "shipped_checkpoint", "actor_policy"]
 
 log = logging.getLogger(__name__)
 
@@ -64,49 +62,40 @@ def load_actor(folder: str | Path):
     return actor, cfg
 
 
-class LearnedSupervisor(Controller):
+def actor_policy(actor):
+    """``obs -> action`` of a torch actor on the environment's spaces: the rows of a shared per-zone
+    observation (n, d) are a batch for the actor; a building's (d,) a batch of one."""
+
+    def act(obs):
+        x = torch.from_numpy(np.asarray(obs, np.float32))
+        with torch.no_grad():
+            return actor(x.reshape(-1, x.shape[-1])).numpy()
+
+    return act
+
+
+class LearnedSupervisor(EnvPolicy):
     """A trained actor behind the controller protocol."""
 
     name = "learned"
     agent = "ddpg"
-    horizon_h = FORECAST_HOURS
 
     def __init__(self, checkpoint: str | None = None, actor=None, task: TaskConfig | dict | None = None,
                  empc_factory=None, **_ignored):
-        super().__init__()
+        super().__init__(None, task, empc_factory)
         self.checkpoint = checkpoint
         self._actor = actor
-        self._task_cfg = task
-        self._empc_factory = empc_factory
 
     def reset(self, scenario, seed=None) -> None:
-        super().reset(scenario, seed)
-        if self._actor is not None:
-            actor, task = self._actor, self._task_cfg
-        else:
+        if self._actor is None:  # the checkpoint's (the shipped one depends on the scenario)
             folder = Path(self.checkpoint) if self.checkpoint else shipped_checkpoint(self.agent, scenario.name)
-            actor, cfg = load_actor(folder)
-            task = cfg["task"]
-        cfg = task if isinstance(task, TaskConfig) else TaskConfig(**task)
-        self.actor = actor
+            self.actor, cfg = load_actor(folder)
+            self._task_cfg = cfg["task"]
+        else:
+            self.actor = self._actor
         self.actor.eval()
-        self.task = make_task(scenario, cfg, self._empc_factory)
-        self.task.reset(1, seed)
-        p = scenario.params
-        self.horizon = max(p.slots_in(FORECAST_HOURS), cfg.empc_horizon or p.slots_in(6.0))
-
-    def act(self, observation: Observation, forecast: Forecast) -> Setpoints:
-        s = self.task.state(observation, forecast, 0)
-        with torch.no_grad():
-            a = self.actor(torch.from_numpy(s)).numpy().astype(float)
-        sp = self.task.setpoints(a, observation, forecast, 0)
-        self.diagnostics = {"action_battery": float(np.mean(a[:, 0]))}
-        if self.task.cfg.task == "combo":
-            self.diagnostics["w_c"] = float(self.task.w_c[0])
-            for k, v in (getattr(self.task.empcs[0], "diagnostics", None) or {}).items():
-                if np.ndim(v) == 0 and not isinstance(v, str):
-                    self.diagnostics[f"empc_{k}"] = v
-        return sp
+        self.policy = actor_policy(self.actor)
+        super().reset(scenario, seed)
 
 
 class DdpgController(LearnedSupervisor):

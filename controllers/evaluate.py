@@ -94,7 +94,7 @@ def run_compare(scenario: str = "kolkata-summer", controllers: str | list[str] |
     from twin.scenario import load_scenario
     from twin.sim import run_dates, simulate
 
-    from .registry import make_controller
+    from .registry import controller_label, make_controller
 
     sc = load_scenario(scenario)
     controllers = default_compare() if controllers is None else controllers
@@ -110,9 +110,11 @@ def run_compare(scenario: str = "kolkata-summer", controllers: str | list[str] |
         bar = tqdm(total=len(names) * len(run) * sc.params.slots_per_day, desc="compare", unit="slot",
                    file=sys.stderr, dynamic_ncols=True)
     done = 0
-    for name in names:
+    for spec in names:
+        name = spec
         try:
-            ctrl = make_controller(name, **(options or {}).get(name, {}))
+            name = controller_label(spec)  # an outside policy LABEL=SPEC is listed as LABEL
+            ctrl = make_controller(spec, **(options or {}).get(name, {}))
         except (ValueError, FileNotFoundError) as e:
             missing[name] = str(e)
             if bar is not None:

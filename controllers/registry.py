@@ -10,6 +10,12 @@ controller's name).
 An entry names its class by ``"module:attribute"``, so that listing the registry imports nothing and
 building a controller imports only its own family (the learning family pulls in torch, the MPC family
 CasADi).
+
+Outside policies are controllers too: a name that is not registered but is a policy spec
+(``module:callable``, a Stable-Baselines3 ``.zip``, a TorchScript file or a cotwin checkpoint folder,
+optionally labelled ``LABEL=SPEC``) resolves to an :class:`Entry` of :class:`controllers.policy.OutsidePolicy`
+(:func:`policy_entry`), scored through the environment's observation and action map exactly like the
+shipped agents; so ``simulate``, ``compare``, ``run`` and ``control`` take it wherever they take a name.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ __all__ = [
     "estimator_names",
     "trainable_names",
     "get_controller",
+    "policy_entry",
     "make_controller",
     "make_estimator",
     "controller_help",
@@ -70,6 +77,8 @@ class Entry:
     that differ from the preset follow after a ``;`` as ``key=value``)."""
     in_compare: bool = True
     """Whether ``cotwin compare`` runs it by default."""
+    defaults: tuple[tuple[str, object], ...] = ()
+    """Constructor keywords the entry always passes (an outside policy's spec and label)."""
 
     def load(self):
         module, _, attr = self.target.partition(":")
@@ -125,16 +134,40 @@ def trainable_names() -> list[str]:
     return [name for name, e in controller_entries().items() if e.trainable]
 
 
+def policy_entry(name: str) -> Entry | None:
+    """The entry of an outside policy ``[LABEL=]SPEC`` (see the module docstring), or None if ``name`` is
+    not a policy spec."""
+    from .policy import is_policy_spec
+
+    label, sep, spec = name.partition("=")
+    if not sep:
+        label, spec = name, name
+    if not (label and spec and is_policy_spec(spec)):
+        return None
+    return Entry(label, "controllers.policy:OutsidePolicy", f"outside policy {spec}",
+                 defaults=(("policy", spec), ("name", label)))
+
+
 def get_controller(name: str) -> Entry:
     entries = controller_entries()
-    if name not in entries:
-        raise ValueError(f"unknown controller {name!r}; known: {', '.join(entries)}")
-    return entries[name]
+    if name in entries:
+        return entries[name]
+    entry = policy_entry(name)
+    if entry is None:
+        raise ValueError(f"unknown controller {name!r}; known: {', '.join(entries)}; or an outside policy: "
+                         f"module:callable, a Stable-Baselines3 .zip, a TorchScript file or a checkpoint folder")
+    return entry
+
+
+def controller_label(name: str) -> str:
+    """The name a controller is listed under: its registered name, or an outside policy's label."""
+    return get_controller(name).name
 
 
 def make_controller(name: str, **options):
     """Build a controller by name with its options (``cotwin simulate --controller NAME``)."""
-    return get_controller(name).load()(**options)
+    entry = get_controller(name)
+    return entry.load()(**{**dict(entry.defaults), **options})
 
 
 def make_estimator(name: str, scenario, **options):

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from twin.battery import feasible_power_kw
+from twin.dispatch import generator_rule_kw
 from twin.forecast import Forecast
 from twin.hvac import hvac_power_kw
 from twin.interface import Observation, Setpoints
@@ -16,23 +16,9 @@ __all__ = ["RuleBasedController", "dg_rule"]
 
 
 def dg_rule(obs: Observation, fc: Forecast, params, net_kw: float, soc_on: float = 0.3) -> float:
-    """The generator command of the rule [kW]: off while the grid is up. Islanded, the battery carries the
-    net load while it can; the set runs when the battery cannot carry it this slot (too much power, or not
-    enough energy above its floor), then at the part the battery cannot take, and when the SOC is below
-    ``soc_on`` and the net load is at least the set's minimum stable load, then at the whole net load (the
-    battery is spared). A small load is never worth starting the set for while the battery can carry it:
-    the set's no-load fuel alone costs more. Within [min_kw, rated_kw]."""
-    if obs.grid_available:
-        return 0.0
-    ds = params.diesel
-    lo, _ = feasible_power_kw(np.array([obs.soc]), params.battery, float(params.slot_s))
-    battery_can_kw = max(-float(lo[0]), 0.0)  # what the battery can deliver over the slot
-    if net_kw > battery_can_kw:
-        short = net_kw - (battery_can_kw if obs.soc >= soc_on else 0.0)
-        return float(np.clip(short, ds.min_kw, ds.rated_kw))
-    if obs.soc < soc_on and net_kw >= ds.min_kw:
-        return float(np.clip(net_kw, ds.min_kw, ds.rated_kw))
-    return 0.0
+    """The generator command of the rule [kW] for one building: :func:`twin.dispatch.generator_rule_kw`
+    (written once there, because the learning tasks' action maps apply the same rule)."""
+    return float(generator_rule_kw(obs.soc, obs.grid_available, net_kw, params, soc_on))
 
 
 class RuleBasedController(Controller):

@@ -1,8 +1,9 @@
-"""What DDPG and TD3 share around the training loop: the split of validation days, the closed-loop
-evaluation of an actor, and the run folder (hyperparameters, episode CSV, training curve, checkpoint).
+"""What DDPG and TD3 share around the training loop: the training environment, the closed-loop
+evaluation of an actor, the score it is selected by, and the run folder (hyperparameters, episode CSV,
+training curve, checkpoint).
 
-Model selection uses *validation* days: the last training days, held out of the episodes. The scenario's
-test days are only ever used to report the selected checkpoint.
+Model selection uses the scenario's *validation* days (``[days] validation``: held out of the training
+days); the test days are only ever used to report the selected checkpoint.
 """
 
 from __future__ import annotations
@@ -16,23 +17,40 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["split_validation", "evaluate_actor", "RunFolder", "score"]
+__all__ = ["make_envs", "evaluate_actor", "RunFolder", "score", "seed_everything"]
+
+#: the environment id the trainers learn through (its ``scenario`` option selects the scenario)
+ENV_ID = "cotwin/Microgrid-v0"
 
 
-def split_validation(scenario, validation_days: int):
-    """(training dates, validation dates): the last ``validation_days`` training days are held out."""
-    days = list(scenario.train_days)
-    if validation_days <= 0:
-        return days, []
-    if validation_days >= len(days):
-        raise ValueError(f"validation_days must be < the {len(days)} training days of {scenario.name!r}, "
-                         f"got {validation_days}")
-    return days[:-validation_days], days[-validation_days:]
+def make_envs(scenario: str, num_envs: int, task, empc_factory=None, split: str = "train"):
+    """The vector environment a trainer learns through: ``gym.make_vec`` of the registered id with the
+    task's options (the buildings stepped together by the batched plant)."""
+    import gymnasium as gym
+
+    import twin.env  # noqa: F401  (registers the ids)
+
+    if task.task == "combo" and empc_factory is None:
+        from .policy import combo_empc
+
+        empc_factory = combo_empc
+    extra = {"empc_factory": empc_factory} if empc_factory is not None else {}
+    return gym.make_vec(ENV_ID, num_envs=num_envs, vectorization_mode="vector_entry_point", scenario=scenario,
+                        split=split, **extra, **task.to_dict())
+
+
+def seed_everything(seed: int, threads: int) -> None:
+    """One thread and deterministic kernels, torch's generator seeded: the same seed gives the same run
+    bit for bit on one machine (numpy's generators are seeded by the caller)."""
+    torch.set_num_threads(threads)
+    if not torch.are_deterministic_algorithms_enabled():
+        torch.use_deterministic_algorithms(True)
+    torch.manual_seed(seed)
 
 
 def score(kpis: dict, comfort_weight_rs_per_kh: float) -> float:
-    """The figure checkpoints are ranked by: cost + W * tdis (lower is better). [Rs]"""
-    return float(kpis["cost_rs"] + comfort_weight_rs_per_kh * kpis["tdis_kh"])
+    """The figure checkpoints are ranked by: total cost + W * tdis (lower is better). [Rs]"""
+    return float(kpis["total_cost_rs"] + comfort_weight_rs_per_kh * kpis["tdis_kh"])
 
 
 def evaluate_actor(actor, task_cfg, scenario, dates, *, seed: int = 0, name: str = "ddpg", empc_factory=None):
@@ -61,8 +79,10 @@ class RunFolder:
     ``training_curve.png``, and the checkpoint (``actor.pt``, ``config.json``; the best-on-validation
     actor in ``best/``)."""
 
-    EPISODE_FIELDS = ("episode", "env_steps", "wall_s", "return", "cost_rs", "tdis_kh", "noise_sigma")
-    EVAL_FIELDS = ("episode", "env_steps", "wall_s", "train_s", "val_cost_rs", "val_tdis_kh", "val_score")
+    EPISODE_FIELDS = ("episode", "env_steps", "wall_s", "return", "objective_rs", "total_cost_rs", "cost_rs",
+                      "tdis_kh", "noise_sigma")
+    EVAL_FIELDS = ("episode", "env_steps", "wall_s", "train_s", "val_total_cost_rs", "val_cost_rs", "val_tdis_kh",
+                   "val_score")
 
     def __init__(self, path: str | Path | None):
         self.path = Path(path) if path else None
@@ -133,15 +153,15 @@ class RunFolder:
         ax.plot(ep, ret, ".", ms=2, alpha=0.3, label="episode return")
         ax.plot(ep[k - 1:], smooth, "-", lw=1.5, label=f"mean of {k}")
         ax.set_xlabel("episode (building-day)")
-        ax.set_ylabel("return (unscaled reward)")
+        ax.set_ylabel("return (the environment's reward)")
         ax.legend(loc="lower right", fontsize=8)
         ax.grid(alpha=0.3)
         if self.evaluations:
             ax = axes[0, 1]
             e = np.array([r["episode"] for r in self.evaluations])
-            ax.plot(e, [r["val_cost_rs"] for r in self.evaluations], "o-", ms=3, label="cost [Rs]")
+            ax.plot(e, [r["val_total_cost_rs"] for r in self.evaluations], "o-", ms=3, label="total cost [Rs]")
             ax.set_xlabel("episode")
-            ax.set_ylabel("validation cost [Rs]")
+            ax.set_ylabel("validation total cost [Rs]")
             ax2 = ax.twinx()
             ax2.plot(e, [r["val_tdis_kh"] for r in self.evaluations], "s-", ms=3, color="tab:red",
                      label="tdis [K h]")
@@ -156,14 +176,18 @@ class RunFolder:
 
 
 #: KPIs a shipped checkpoint's test compares with what is recorded beside it
-CHECKED_KPIS = ("cost_rs", "tdis_kh", "hvac_energy_kwh", "temperature_mean_c", "paper_rmse_k", "battery_throughput_kwh")
+CHECKED_KPIS = ("cost_rs", "total_cost_rs", "tdis_kh", "hvac_energy_kwh", "temperature_mean_c", "paper_rmse_k",
+                "battery_throughput_kwh")
 
 
 def record_checkpoint_kpis(folder: str | Path, agent: str, scenario: str = "kolkata-summer", check_days: int = 2,
                            seed: int = 0, extra: dict | None = None) -> dict:
-    """Evaluate the checkpoint in ``folder`` as controller ``agent`` on the scenario's test days and write
-    ``kpis.json`` beside it: the KPIs on the first ``check_days`` test days (which the tests re-check) and
-    on all test days (the figures the docs quote)."""
+    """Evaluate the checkpoint in ``folder`` as controller ``agent`` and write ``kpis.json`` beside it: the
+    KPIs on the first ``check_days`` test days (which the tests re-check), on the validation days (what
+    design choices are made on) and on all test days (the final figures the docs quote), and the SHA-256
+    of ``actor.pt`` (a retraining with the same seed on the same machine gives the same file)."""
+    import hashlib
+
     from twin.kpi import compute_kpis
     from twin.scenario import load_scenario
     from twin.sim import simulate
@@ -172,8 +196,13 @@ def record_checkpoint_kpis(folder: str | Path, agent: str, scenario: str = "kolk
 
     folder = Path(folder)
     sc = load_scenario(scenario)
-    out = {"agent": agent, "scenario": scenario, "seed": seed, "checked_kpis": list(CHECKED_KPIS)}
-    for key, dates in (("check", list(sc.test_days)[:check_days]), ("test", list(sc.test_days))):
+    out = {"agent": agent, "scenario": scenario, "seed": seed, "checked_kpis": list(CHECKED_KPIS),
+           "actor_sha256": hashlib.sha256((folder / "actor.pt").read_bytes()).hexdigest()}
+    runs = [("check", list(sc.test_days)[:check_days]), ("validation", list(sc.validation_days)),
+            ("test", list(sc.test_days))]
+    for key, dates in runs:
+        if not dates:
+            continue
         traj = simulate(sc, make_controller(agent, checkpoint=str(folder)), dates=dates, seed=seed)
         k = compute_kpis(traj)
         out[key] = {"dates": [d.isoformat() for d in dates], "kpis": k}
@@ -206,8 +235,8 @@ def ship_checkpoint(run_dir: str | Path, agent: str, scenario: str, summary: dic
         extra["training"] = {k: summary.get(k) for k in ("seed", "episodes", "env_steps", "updates", "train_s",
                                                          "env_steps_per_s", "selected_episode", "validation_dates")}
         if summary.get("validation_kpis"):
-            extra["training"]["validation_cost_rs"] = summary["validation_kpis"]["cost_rs"]
-            extra["training"]["validation_tdis_kh"] = summary["validation_kpis"]["tdis_kh"]
+            for k in ("total_cost_rs", "cost_rs", "tdis_kh"):
+                extra["training"][f"validation_{k}"] = summary["validation_kpis"][k]
     record_checkpoint_kpis(dst, agent, scenario, extra=extra)
     return dst
 

@@ -3,11 +3,7 @@
 The three changes, each marked ``# TD3:`` below: two critics and the smaller of their targets (clipped
 double Q), target policy smoothing (clipped Gaussian noise on the target action), and delayed policy and
 target updates (every ``policy_frequency`` critic updates). Everything else - hyperparameters and presets,
-networks, exploration by OU noise, the loop, the run folder - is DDPG's.
-
-The state, action and reward (the paper's scenario 3 "pure", or scenario 2 "combo") live in
-``controllers/mdp.py``; the replay buffer and OU noise in ``controllers/replay_buffer.py``; the run folder and
-the evaluation in ``controllers/runs.py``.
+networks, exploration by OU noise, the loop through the vector environment, the run folder - is DDPG's.
 """
 
 from __future__ import annotations
@@ -22,21 +18,22 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .mdp import STATE_VERSION, BatchTwin, TaskConfig, make_task
+from twin.tasks import STATE_VERSION, TaskConfig
+
 from .replay_buffer import OUNoise, ReplayBuffer
-from .runs import RunFolder, evaluate_actor, score, split_validation
+from .runs import RunFolder, evaluate_actor, make_envs, score, seed_everything
 
 ALGORITHM = "td3"
 
 
 @dataclass
 class Hyperparameters:
-    """Everything a TD3 run depends on; one seed drives numpy, torch and the twin."""
+    """Everything a TD3 run depends on; one seed drives numpy, torch and the environment."""
 
     seed: int = 1
-    """Seed of the run (network initialisation, exploration, replay sampling, training days)."""
+    """Seed of the run (network initialisation, exploration, replay sampling, the environment's episodes)."""
     scenario: str = "kolkata-summer"
-    """Scenario trained on (its training days, minus the validation days)."""
+    """Scenario trained on (its training days; its validation days select the checkpoint)."""
     episodes: int = 1600
     """Training episodes, each one building-day of 48 slots on a random training date."""
     num_envs: int = 16
@@ -69,20 +66,20 @@ class Hyperparameters:
     """Share of the episodes over which the noise decays."""
     noise_theta: float = 0.15
     """Mean reversion of the OU noise per slot."""
-    validation_days: int = 5
-    """Last training days held out for model selection (0: keep the final actor)."""
-    eval_every: int = 160
-    """Episodes between evaluations on the validation days."""
-    threads: int = 1
-    """torch intra-op threads (the machine is shared)."""
     policy_noise: float = 0.2
     """TD3: standard deviation of the target policy smoothing noise (actions in [-1, 1])."""
     noise_clip: float = 0.5
     """TD3: clip of the target policy smoothing noise."""
     policy_frequency: int = 2
     """TD3: critic updates per actor (and target) update."""
+    validation: bool = True
+    """Select the best actor on the scenario's validation days (False: keep the last actor, the paper's)."""
+    eval_every: int = 160
+    """Episodes between evaluations on the validation days."""
+    threads: int = 1
+    """torch intra-op threads (the machine is shared)."""
     task: TaskConfig = field(default_factory=TaskConfig)
-    """State, action and reward (controllers/mdp.py)."""
+    """The environment's task options: observation, action map and reward (twin/tasks.py)."""
 
     def __post_init__(self) -> None:
         if isinstance(self.task, dict):
@@ -103,7 +100,7 @@ def preset(name: str, agent: str = "ddpg", **overrides) -> Hyperparameters:
         hp = Hyperparameters(
             episodes=50 if combo else 100, num_envs=1, hidden=128, norm="batch", actor_lr=1e-3, critic_lr=1e-3,
             tau=0.001, batch_size=128, buffer_size=50_000, learning_starts=128, updates_per_step=1,
-            noise_sigma=0.35, noise_sigma_end=0.05, noise_decay=1.0, validation_days=0, eval_every=10_000,
+            noise_sigma=0.35, noise_sigma_end=0.05, noise_decay=1.0, validation=False, eval_every=10_000,
             task=TaskConfig(task="combo" if combo else "pure", layout="zone", features="paper", reward="paper",
                             w_c_mode="increment", battery_mode="power", soc_shaping=False,
                             shared_battery_noise=False))
@@ -169,31 +166,28 @@ def train(hp: Hyperparameters, out: str | None = None, *, agent: str = "ddpg", p
     """
     from twin.scenario import load_scenario
 
-    torch.set_num_threads(hp.threads)
-    torch.manual_seed(hp.seed)
+    seed_everything(hp.seed, hp.threads)
     gen = torch.Generator().manual_seed(hp.seed)  # TD3: the smoothing noise
-    rng_env, rng_noise, rng_buffer, rng_explore = (np.random.default_rng(s)
-                                                   for s in np.random.SeedSequence(hp.seed).spawn(4))
+    rng_noise, rng_buffer, rng_explore = (np.random.default_rng(s) for s in np.random.SeedSequence(hp.seed).spawn(3))
     sc = load_scenario(hp.scenario)
-    train_dates, val_dates = split_validation(sc, hp.validation_days)
-    task = make_task(sc, hp.task, empc_factory)
-    twin = BatchTwin(sc, hp.num_envs, dates=train_dates)
-    B, A = hp.num_envs, task.agents
+    val_dates = list(sc.validation_days) if hp.validation else []
+    task_cfg = dataclasses.replace(hp.task, shaping_gamma=hp.gamma)  # the shaping uses the agent's discount
+    envs = make_envs(hp.scenario, hp.num_envs, task_cfg, empc_factory)
+    obs_shape, act_shape = envs.single_observation_space.shape, envs.single_action_space.shape
+    B, A = hp.num_envs, obs_shape[0] if len(obs_shape) == 2 else 1  # agents sharing the policy per building
+    obs_dim, act_dim = obs_shape[-1], act_shape[-1]
     run = RunFolder(out)
-    run.write_hyperparameters(hp)
-    config = checkpoint_config(hp, task.obs_dim, task.act_dim, agent)
+    run.write_hyperparameters(dataclasses.replace(hp, task=task_cfg))
+    config = checkpoint_config(dataclasses.replace(hp, task=task_cfg), obs_dim, act_dim, agent)
 
-    actor = Actor(task.obs_dim, task.act_dim, hp.hidden, hp.norm)
-    qf1 = Critic(task.obs_dim, task.act_dim, hp.hidden, hp.norm)
-    qf2 = Critic(task.obs_dim, task.act_dim, hp.hidden, hp.norm)  # TD3: a second critic
+    actor = Actor(obs_dim, act_dim, hp.hidden, hp.norm)
+    qf1 = Critic(obs_dim, act_dim, hp.hidden, hp.norm)
+    qf2 = Critic(obs_dim, act_dim, hp.hidden, hp.norm)  # TD3: a second critic
     target_actor, qf1_target, qf2_target = (copy.deepcopy(m).eval() for m in (actor, qf1, qf2))
     actor_opt = torch.optim.Adam(actor.parameters(), lr=hp.actor_lr)
     q_opt = torch.optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=hp.critic_lr)
-    rb = ReplayBuffer(task.obs_dim, task.act_dim, hp.buffer_size, rng_buffer)
-    noise = OUNoise((B * A, task.act_dim), rng_noise, theta=hp.noise_theta, sigma=hp.noise_sigma)
-
-    def states_of(views):
-        return np.concatenate([task.state(o, f, b) for b, (o, f) in enumerate(views)])
+    rb = ReplayBuffer(obs_dim, act_dim, hp.buffer_size, rng_buffer)
+    noise = OUNoise((B * A, act_dim), rng_noise, theta=hp.noise_theta, sigma=hp.noise_sigma)
 
     def sigma_at(episode):
         frac = min(1.0, episode / max(1.0, hp.noise_decay * hp.episodes))
@@ -204,72 +198,62 @@ def train(hp: Hyperparameters, out: str | None = None, *, agent: str = "ddpg", p
         from tqdm import tqdm
 
         bar = tqdm(total=hp.episodes, desc=f"train {agent}", unit="ep", file=sys.stderr, dynamic_ncols=True)
-    task.reset(B, hp.seed)
-    views = twin.reset(rng_env)
-    obs = states_of(views)
+    obs, _ = envs.reset(seed=hp.seed)
     episode, env_steps, updates, eval_s = 0, 0, 0, 0.0
-    ret, cost, tdis = np.zeros(B), np.zeros(B), np.zeros(B)
     best = {"score": np.inf, "state": None, "episode": None, "kpis": None}
     next_eval = hp.eval_every
     while episode < hp.episodes:
         # act: random actions first, then the actor plus OU noise
         if rb.size < hp.learning_starts:
-            actions = rng_explore.uniform(-1.0, 1.0, (B * A, task.act_dim))
+            actions = rng_explore.uniform(-1.0, 1.0, (B * A, act_dim))
         else:
             actor.eval()
             with torch.no_grad():
-                actions = actor(torch.from_numpy(obs)).numpy().astype(float)
+                actions = actor(torch.from_numpy(obs.reshape(B * A, obs_dim))).numpy().astype(float)
             actor.train()
             noise.sigma = sigma_at(episode)
             n_t = noise()
-            for j in task.building_dims:  # one decision per building: one noise per building
+            for j in envs.task.building_dims:  # one decision per building: one noise per building
                 n_t[:, j] = np.repeat(n_t[::A, j], A)
             actions = np.clip(actions + n_t, -1.0, 1.0)
-        setpoints = [task.setpoints(actions[b * A:(b + 1) * A], o, f, b) for b, (o, f) in enumerate(views)]
-        step = twin.step(setpoints, rng_env)
-        rewards = np.concatenate([task.reward(step.result, b, step.disc_zone_kh[b], views[b][0]) for b in range(B)])
-        ret += rewards.reshape(B, A).sum(axis=1) / hp.task.reward_scale  # the return logged is unshaped
-        rewards += np.concatenate([task.shaping(views[b], step.next_views[b], hp.gamma) for b in range(B)])
-        next_obs = states_of(step.next_views)
-        rb.add(obs, actions, rewards, next_obs)  # day end is a truncation: no done flag, bootstrap on
+        next_obs, _, terminations, truncations, infos = envs.step(actions.reshape((B,) + act_shape))
+        real_next_obs = next_obs.copy()  # a truncated episode bootstraps from its final observation
+        if "final_obs" in infos:
+            real_next_obs[infos["_final_obs"]] = infos["final_obs"][infos["_final_obs"]]
+        rb.add(obs.reshape(B * A, obs_dim), actions, infos["agent_rewards"].reshape(B * A),
+               real_next_obs.reshape(B * A, obs_dim), np.repeat(terminations, A))
+        obs = next_obs
         env_steps += B
-        cost += step.result.cost_rs
-        tdis += step.disc_zone_kh.sum(axis=1)
-        views = step.views
 
-        if step.truncated:  # all buildings finish their day together
+        if "final_info" in infos:  # all buildings finish their episode together
+            ep = infos["final_info"]["episode"]
             for b in range(B):
                 run.episode({"episode": episode + b + 1, "env_steps": env_steps, "wall_s": run.wall_s(),
-                             "return": float(ret[b]), "cost_rs": float(cost[b]), "tdis_kh": float(tdis[b]),
-                             "noise_sigma": noise.sigma})
+                             "return": float(ep["r"][b]), "objective_rs": float(ep["objective_rs"][b]),
+                             "total_cost_rs": float(ep["total_cost_rs"][b]), "cost_rs": float(ep["cost_rs"][b]),
+                             "tdis_kh": float(ep["tdis_kh"][b]), "noise_sigma": noise.sigma})
             episode += B
-            ret[:], cost[:], tdis[:] = 0.0, 0.0, 0.0
             noise.reset()
-            for b in range(B):
-                task.reset_one(b, hp.seed)
-            obs = states_of(views)
             if bar is not None:
-                recent = [r["return"] for r in run.episodes[-50:]]
+                recent = [r["objective_rs"] for r in run.episodes[-50:]]
                 bar.update(min(B, hp.episodes - bar.n))
-                bar.set_postfix({"return": f"{run.episodes[-1]['return']:.0f}", "recent": f"{np.mean(recent):.0f}",
+                bar.set_postfix({"objective": f"{np.mean(recent):.0f} Rs",
                                  "steps/s": f"{env_steps / (run.wall_s() - eval_s):.0f}"})
             if val_dates and (episode >= next_eval or episode >= hp.episodes):
                 next_eval += hp.eval_every
                 t_eval = run.wall_s()
-                kpis, _ = evaluate_actor(actor, hp.task, sc, val_dates, seed=hp.seed, name=agent,
+                kpis, _ = evaluate_actor(actor, task_cfg, sc, val_dates, seed=hp.seed, name=agent,
                                          empc_factory=empc_factory)
-                s = score(kpis, hp.task.comfort_weight_rs_per_kh)
+                s = score(kpis, task_cfg.comfort_weight_rs_per_kh)
                 row = {"episode": episode, "env_steps": env_steps, "wall_s": run.wall_s(),
-                       "train_s": t_eval - eval_s,
+                       "train_s": t_eval - eval_s, "val_total_cost_rs": kpis["total_cost_rs"],
                        "val_cost_rs": kpis["cost_rs"], "val_tdis_kh": kpis["tdis_kh"], "val_score": s}
                 run.evaluation(row)
                 if s < best["score"]:
                     best = {"score": s, "state": copy.deepcopy(actor.state_dict()), "episode": episode, "kpis": kpis}
                 if on_eval is not None:
-                    on_eval(row, actor, hp.task)
+                    on_eval(row, actor, task_cfg)
                 eval_s += run.wall_s() - t_eval
-        else:
-            obs = next_obs
 
         # learn
         if rb.size >= max(hp.learning_starts, hp.batch_size):
@@ -301,6 +285,7 @@ def train(hp: Hyperparameters, out: str | None = None, *, agent: str = "ddpg", p
                                 bt.copy_(bn)
     if bar is not None:
         bar.close()
+    envs.close()
 
     final_state = copy.deepcopy(actor.state_dict())
     run.save_actor(actor, config, "final")
@@ -316,7 +301,7 @@ def train(hp: Hyperparameters, out: str | None = None, *, agent: str = "ddpg", p
                "validation_kpis": best["kpis"], "validation_dates": [d.isoformat() for d in val_dates]}
     if test_days is None or test_days > 0:
         dates = list(sc.test_days)[: test_days or None]
-        kpis, _ = evaluate_actor(actor, hp.task, sc, dates, seed=hp.seed, name=agent, empc_factory=empc_factory)
+        kpis, _ = evaluate_actor(actor, task_cfg, sc, dates, seed=hp.seed, name=agent, empc_factory=empc_factory)
         summary["test_kpis"] = kpis
         summary["test_dates"] = [d.isoformat() for d in dates]
     run.write_json("summary.json", summary)

@@ -12,7 +12,7 @@ class FakeEmpc:
     name = "fake-empc"
     horizon = 12
 
-    def __init__(self, horizon: int = 12, w_e: float = 0.5, w_c: float = 0.5):
+    def __init__(self, cfg=None, horizon: int = 12, w_e: float = 0.5, w_c: float = 0.5):
         self.horizon = horizon
         self.w_e, self.w_c = w_e, w_c
         self.diagnostics: dict = {}

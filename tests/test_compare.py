@@ -15,7 +15,7 @@ from controllers.runs import run_train
 def tiny_checkpoint(tmp_path_factory):
     out = tmp_path_factory.mktemp("ckpt") / "ddpg"
     run_train("ddpg", episodes=2, seed=0, out=str(out), num_envs=2, learning_starts=48, batch_size=16, hidden=16,
-              validation_days=0, test_days=0)
+              validation=False, test_days=0)
     return out
 
 
@@ -66,13 +66,13 @@ def test_cli_compare_json(capsys, tiny_checkpoint):
 
 def test_cli_train_json_and_table(tmp_path, capsys):
     rc = main(["train", "--agent", "td3", "--episodes", "2", "--num-envs", "2", "--seed", "4", "--out",
-               str(tmp_path / "run"), "--json", "--test-days", "1", "--validation-days", "1"])
+               str(tmp_path / "run"), "--json", "--test-days", "1", "--no-validation"])
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     assert out["agent"] == "td3" and out["episodes"] == 2 and out["test_kpis"]["slots"] == 48
     assert (tmp_path / "run" / "training_curve.png").exists()
     rc = main(["train", "--agent", "ddpg", "--episodes", "2", "--num-envs", "2", "--test-days", "0",
-               "--validation-days", "0", "--layout", "zone", "--features", "paper"])
+               "--no-validation", "--layout", "zone", "--features", "paper"])
     assert rc == 0
     assert "env steps/s" in capsys.readouterr().out
     assert main(["train", "--agent", "ddpg", "--episodes", "0"]) == 2  # bad input: one line, no traceback

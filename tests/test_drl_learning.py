@@ -10,11 +10,13 @@ from hypothesis import given
 from hypothesis import strategies as st
 from numpy.testing import assert_allclose
 
-from controllers.mdp import BatchTwin, TaskConfig, make_task, observation_of
+from controllers.policy import EnvPolicy
 from controllers.replay_buffer import OUNoise, ReplayBuffer
-from twin.sim import Simulator
+from twin.env import MicrogridEnv
+from twin.sim import simulate
+from twin.tasks import TaskConfig, make_task
 
-TINY = dict(num_envs=2, learning_starts=64, batch_size=32, hidden=32, validation_days=1, eval_every=2,
+TINY = dict(num_envs=2, learning_starts=64, batch_size=32, hidden=32, validation=False, eval_every=2,
             updates_per_step=1)
 
 
@@ -42,86 +44,78 @@ def test_ou_noise_is_seeded_and_mean_reverting():
     assert_allclose(xa[200:].std(), 0.3 / np.sqrt(0.15 * 1.85), rtol=0.2)
 
 
+def _ctx(env):
+    return env.unwrapped.core.ctx
+
+
 @pytest.mark.parametrize("layout,features,dim", [("central", "paper", 11), ("central", "rich", 68),
                                                  ("zone", "paper", 11), ("zone", "rich", 58)])
 def test_pure_task_dimensions_and_rotation(summer, layout, features, dim):
-    task = make_task(summer, TaskConfig(layout=layout, features=features))
-    assert task.obs_dim == dim
-    twin = BatchTwin(summer, 1)
-    obs, fc = twin.reset(np.random.default_rng(0))[0]
-    x = task.state(obs, fc)
-    assert x.shape == (task.agents, dim) and x.dtype == np.float32 and np.all(np.isfinite(x))
+    env = MicrogridEnv(summer, layout=layout, features=features, split="test", randomize_initial=False)
+    obs, _ = env.reset(options={"date": summer.test_days[0]})
+    assert env.task.obs_dim == dim
+    x = obs.reshape(-1, dim)
+    assert x.dtype == np.float32 and np.all(np.isfinite(x))
     if layout == "zone":
-        t = (obs.zone_temperature_c - 25.0) / 5.0
+        t = (env.unwrapped.core.state.zone_temperature_c[0] - 25.0) / 5.0
         for i in range(7):  # the paper's rotation: the zone's own temperature first
             assert_allclose(x[i, 2:9], np.roll(t, -i), rtol=1e-6)
 
 
-@given(st.lists(st.one_of(st.floats(-5, 5), st.just(float("nan"))), min_size=16, max_size=16),
-       st.sampled_from(["central", "zone"]))
-def test_actions_always_map_into_the_plant_bounds(summer_task_views, values, layout):
-    obs, fc = summer_task_views
-    task = make_task_cached(layout)
-    a = np.array(values[: task.agents * task.act_dim] + [0.0] * max(0, task.agents * task.act_dim - 16))
-    sp = task.setpoints(a[: task.agents * task.act_dim], obs, fc)
-    p = task.params
-    assert np.all(sp.flow_kg_s >= np.asarray(p.hvac.flow_lo) - 1e-12)
-    assert np.all(sp.flow_kg_s <= np.asarray(p.hvac.flow_hi) + 1e-12)
-    assert -p.battery.max_discharge_kw - 1e-9 <= sp.battery_kw <= p.battery.max_charge_kw + 1e-9
-    assert sp.dg_kw == 0.0  # grid up: the documented rule keeps the generator off
-
-
-_TASKS = {}
-
-
-def make_task_cached(layout):
-    from twin.scenario import load_scenario
-
-    if layout not in _TASKS:
-        _TASKS[layout] = make_task(load_scenario("kolkata-summer"), TaskConfig(layout=layout))
-    return _TASKS[layout]
-
-
 @pytest.fixture(scope="module")
-def summer_task_views():
+def summer_envs():
     from twin.scenario import load_scenario
 
-    twin = BatchTwin(load_scenario("kolkata-summer"), 1)
-    return twin.reset(np.random.default_rng(0))[0]
+    sc = load_scenario("kolkata-summer")
+    out = {}
+    for layout in ("central", "zone"):
+        env = MicrogridEnv(sc, layout=layout, split="test", randomize_initial=False)
+        env.reset(options={"date": sc.test_days[0]})
+        out[layout] = env
+    return out
 
 
-def test_full_and_off_actions_reach_the_flow_limits(summer):
-    task = make_task(summer, TaskConfig(layout="central"))
-    twin = BatchTwin(summer, 1)
-    obs, fc = twin.reset(np.random.default_rng(0))[0]
-    off = task.setpoints(np.full(8, -0.96), obs, fc)  # what tanh gives for "off"
-    full = task.setpoints(np.full(8, 0.96), obs, fc)
-    assert np.all(off.flow_kg_s == 0.0)
-    assert_allclose(full.flow_kg_s, summer.params.hvac.flow_hi)
+@given(st.lists(st.one_of(st.floats(-5, 5), st.just(float("nan"))), min_size=14, max_size=14),
+       st.sampled_from(["central", "zone"]))
+def test_actions_always_map_into_the_plant_bounds(summer_envs, values, layout):
+    env = summer_envs[layout]
+    task = env.task
+    a = np.array(values[: task.agents * task.act_dim])
+    flow, bat, dg = task.setpoints(a[None], _ctx(env))
+    p = task.params
+    assert np.all(flow >= np.asarray(p.hvac.flow_lo) - 1e-12)
+    assert np.all(flow <= np.asarray(p.hvac.flow_hi) + 1e-12)
+    assert -p.battery.max_discharge_kw - 1e-9 <= bat[0] <= p.battery.max_charge_kw + 1e-9
+    assert dg[0] == 0.0  # grid up: the documented rule keeps the generator off
 
 
-def test_batch_twin_observes_like_the_simulator(summer):
-    """Training sees exactly what a controller sees under simulate()."""
-    twin = BatchTwin(summer, 2, randomize_initial=False)
-    rng = np.random.default_rng(3)
-    views = twin.reset(rng)
-    date = twin.core.dates[1]
-    sim = Simulator(summer, [date])
-    task = make_task(summer, TaskConfig(layout="central"))
-    for _ in range(5):
-        o_sim = sim.observe()
-        o_tw, f_tw = views[1]
-        for field in ("zone_temperature_c", "outdoor_temperature_c", "soc", "price_rs_per_kwh", "hvac_kw",
-                      "comfort_upper_c", "slot"):
-            assert_allclose(np.asarray(getattr(o_tw, field), float), np.asarray(getattr(o_sim, field), float),
-                            rtol=1e-12, err_msg=field)
-        assert_allclose(task.state(o_tw, f_tw), task.state(o_sim, sim.forecast(48)), rtol=1e-6)
-        sps = [task.setpoints(np.full(8, 0.3), o, f) for o, f in views]
-        sim.step(sps[1])
-        views = twin.step(sps, rng).views
-    # and the observation at midnight continues the day into the next date
-    o = observation_of(twin.core.world, summer.params, date, 0, twin.core.state, 0, None)
-    assert o.slot == 0
+def test_full_and_off_actions_reach_the_flow_limits(summer_envs, summer):
+    env = summer_envs["central"]
+    off = env.task.setpoints(np.full((1, 8), -0.96), _ctx(env))[0]  # what tanh gives for "off"
+    full = env.task.setpoints(np.full((1, 8), 0.96), _ctx(env))[0]
+    assert np.all(off == 0.0)
+    assert_allclose(full[0], summer.params.hvac.flow_hi)
+
+
+def test_the_policy_adapter_sees_what_the_env_gives(summer):
+    """Deployment (EnvPolicy under simulate) builds the same observation as the environment, slot by slot,
+    across midnight, and its setpoints drive the plant to the same state."""
+    env = MicrogridEnv(summer, split="test", episode_days=2, randomize_initial=False)
+    obs, _ = env.reset(options={"date": summer.test_days[0]})
+    seen = []
+
+    def policy(x):
+        seen.append(x.copy())
+        return np.tanh(x[:, :2] * 0.7)  # any deterministic function of the observation
+
+    ctrl = EnvPolicy(policy)
+    traj = simulate(summer, ctrl, dates=summer.test_days[:2])
+    env_t = []
+    for k in range(96):
+        assert_allclose(seen[k], obs, rtol=0, atol=0, err_msg=f"slot {k}")
+        obs, _, _, _, info = env.step(np.tanh(obs[:, :2] * 0.7))
+        env_t.append(info["zone_temperature_c"])
+    assert_allclose(np.array(env_t), traj.zones("zone_temperature_c"), rtol=0, atol=1e-12)
 
 
 def _train(agent, seed, **kw):
@@ -136,10 +130,17 @@ def _weights(actor):
     return torch.cat([p.detach().flatten() for p in actor.parameters()]).numpy()
 
 
-def test_ddpg_same_seed_same_run_other_seed_differs():
-    a, b, c = _train("ddpg", 7), _train("ddpg", 7), _train("ddpg", 8)
-    assert_allclose(_weights(a["actor"]), _weights(b["actor"]), rtol=0, atol=0)
+def test_ddpg_same_seed_same_checkpoint_bit_for_bit(tmp_path):
+    """Two trainings with the same seed write the same actor.pt, byte for byte (deterministic kernels, one
+    thread, every generator seeded); another seed differs. Selection on the validation days runs too."""
+    kw = dict(validation=True, eval_every=2, episodes=2)
+    a, b = _train("ddpg", 7, out=str(tmp_path / "a"), **kw), _train("ddpg", 7, out=str(tmp_path / "b"), **kw)
+    c = _train("ddpg", 8, out=str(tmp_path / "c"), **kw)
+    for name in ("actor.pt", "final/actor.pt"):
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
+    assert (tmp_path / "a" / "actor.pt").read_bytes() != (tmp_path / "c" / "actor.pt").read_bytes()
     assert [r["return"] for r in a["run"].episodes] == [r["return"] for r in b["run"].episodes]
+    assert a["validation_kpis"]["total_cost_rs"] == b["validation_kpis"]["total_cost_rs"]
     assert a["test_kpis"]["cost_rs"] == b["test_kpis"]["cost_rs"]
     assert not np.allclose(_weights(a["actor"]), _weights(c["actor"]))
 
@@ -148,7 +149,7 @@ def test_ddpg_same_seed_same_run_other_seed_differs():
 def test_tiny_training_runs_write_a_run_folder(tmp_path, agent, kw):
     out = tmp_path / agent
     s = _train(agent, 1, out=str(out), **kw)
-    for name in ("hyperparameters.json", "episodes.csv", "evaluations.csv", "training_curve.png", "actor.pt",
+    for name in ("hyperparameters.json", "episodes.csv", "training_curve.png", "actor.pt",
                  "config.json", "summary.json", "final/actor.pt"):
         assert (out / name).exists(), name
     cfg = json.loads((out / "config.json").read_text())
@@ -177,53 +178,56 @@ def test_paper_presets_train(tmp_path):
 
 def test_combo_paper_reward_terms(summer):
     """r^b at the SOC bounds and the kappa penalties for w_c out of range, with the paper's factors."""
-    cfg = TaskConfig(task="combo", reward="paper", w_c_mode="increment", reward_scale=1.0)
-    task = make_task(summer, cfg, FakeEmpc)
-    task.reset(1)
-    twin = BatchTwin(summer, 1)
-    rng = np.random.default_rng(0)
-    obs, fc = twin.reset(rng)[0]
+    env = MicrogridEnv(summer, task="combo", reward="paper", w_c_mode="increment", reward_scale=1.0,
+                       empc_factory=FakeEmpc, split="test", randomize_initial=False)
+    env.reset(options={"date": summer.test_days[0]})
+    task = env.task
     task.w_c[0] = 0.9
-    task.setpoints(np.array([0.0, 1.0]), obs, fc)  # asks for w_c = 1.0: above w_max by 0.1
+    _, r, _, _, info = env.step(np.array([0.0, 1.0], np.float32))  # asks for w_c = 1.0: above w_max by 0.1
     assert task.w_raw[0] == pytest.approx(1.0) and task.w_c[0] == pytest.approx(0.9)
-    step = twin.step([task.setpoints(np.array([0.0, 1.0]), obs, fc)], rng)
-    res = step.result
-    r = task.reward(res, 0, step.disc_zone_kh[0], obs)[0]
-    u = 0.3 * res.price_rs_per_kwh[0]
-    p_net = (res.hvac_kw[0] + res.non_hvac_kw[0] - res.pv_available_kw[0]) * 0.5
-    assert r == pytest.approx(-p_net * u - 0.5 * (1.0 - 0.9), rel=1e-6)  # float32 reward
+    u = 0.3 * info["price_rs_per_kwh"]
+    p_net = (info["hvac_kw"] + info["non_hvac_kw"] - info["pv_available_kw"]) * 0.5
+    assert 0.05 < info["soc"] < 0.95  # r^b is zero inside the SOC band
+    assert r == pytest.approx(-p_net * u - 0.5 * (1.0 - 0.9), rel=1e-9)
 
 
 def test_net_load_battery_never_discharges_beyond_the_estimated_net_load(summer):
-    task = make_task(summer, TaskConfig(layout="central", battery_mode="net_load"))
-    twin = BatchTwin(summer, 1)
-    obs, fc = twin.reset(np.random.default_rng(2))[0]
-    net = max(0.0, obs.hvac_kw + fc.non_hvac_kw[0] - fc.pv_kw[0])
-    sp = task.setpoints(np.array([-1.0] + [0.0] * 7), obs, fc)
-    assert sp.battery_kw == pytest.approx(-min(net, summer.params.battery.max_discharge_kw))
-    sp = task.setpoints(np.array([0.5] + [0.0] * 7), obs, fc)  # charging is the power map
-    assert sp.battery_kw == pytest.approx(0.5 * summer.params.battery.max_charge_kw)
-    power = make_task(summer, TaskConfig(layout="central", battery_mode="power"))
-    assert power.setpoints(np.array([-1.0] + [0.0] * 7), obs, fc).battery_kw == -15.0
+    env = MicrogridEnv(summer, layout="central", split="test", randomize_initial=False)
+    env.reset(options={"date": summer.test_days[0]})
+    env.step(np.zeros(8, np.float32))  # a slot of HVAC: the next observation's hvac_kw is that slot's
+    ctx = _ctx(env)
+    s = ctx.exo[0]
+    # by hand: last slot's HVAC power + forecast non-HVAC load - forecast PV (exogenous columns 6, 7)
+    net = max(0.0, float(env.unwrapped.core.last.hvac_kw[0]) + s[6] - s[7])
+    assert net > 0
+    bat = env.task.setpoints(np.array([[-1.0] + [0.0] * 7]), ctx)[1][0]
+    assert bat == pytest.approx(-min(net, summer.params.battery.max_discharge_kw))
+    bat = env.task.setpoints(np.array([[0.5] + [0.0] * 7]), ctx)[1][0]  # charging is the power map
+    assert bat == pytest.approx(0.5 * summer.params.battery.max_charge_kw)
+    power = MicrogridEnv(summer, layout="central", battery_mode="power", split="test", randomize_initial=False)
+    power.reset(options={"date": summer.test_days[0]})
+    assert power.task.setpoints(np.array([[-1.0] + [0.0] * 7]), _ctx(power))[1][0] == -15.0
 
 
 def test_soc_shaping_is_potential_based(summer):
     """gamma Phi(s') - Phi(s), shared by the zones; off in the paper preset."""
-    task = make_task(summer, TaskConfig())
-    twin = BatchTwin(summer, 1)
-    rng = np.random.default_rng(0)
-    view = twin.reset(rng)[0]
-    sp = task.setpoints(np.zeros((7, 2)), *view)
-    nxt = twin.step([sp], rng).next_views[0]
-    f = task.shaping(view, nxt, 0.99)
-    # by hand: Phi = SOC x 30 kWh x 0.95 (delivered) x the mean price of the next 24 h, shared by 7 zones,
-    # times the reward scale 0.05
-    phi = [o.soc * 30.0 * 0.95 * np.mean(fc.price_rs_per_kwh[:48]) for o, fc in (view, nxt)]
-    assert f.shape == (7,) and f == pytest.approx(np.full(7, (0.99 * phi[1] - phi[0]) / 7 * 0.05), rel=1e-5)
+    kw = dict(split="test", randomize_initial=False)
+    env, flat = MicrogridEnv(summer, **kw), MicrogridEnv(summer, soc_shaping=False, **kw)
+    a = np.tile([0.8, 0.0], (7, 1)).astype(np.float32)  # charge: the stored energy's value changes
+    for e in (env, flat):
+        e.reset(options={"date": summer.test_days[0]})
+    view = (env.unwrapped.core.state.soc[0], summer.initial.soc)
+    fc = [env.unwrapped.core.forecaster.forecast(summer.test_days[0], k, 48) for k in (0, 1)]
+    _, r, _, _, info = env.step(a)
+    _, r0, _, _, _ = flat.step(a)
+    # by hand: Phi = SOC x 30 kWh x 0.95 (delivered) x the mean price of the next 24 h, times the reward
+    # scale 0.05, split by the 7 zones
+    phi = [soc * 30.0 * 0.95 * np.mean(f.price_rs_per_kwh[:48]) for soc, f in ((view[0], fc[0]), (info["soc"], fc[1]))]
+    assert info["soc"] > view[0]
+    assert r - r0 == pytest.approx((0.99 * phi[1] - phi[0]) * 0.05, rel=1e-9)
     from controllers.ddpg import preset
 
-    paper = make_task(summer, preset("paper").task)
-    assert np.all(paper.shaping(view, nxt, 0.99) == 0.0)
+    assert preset("paper").task.soc_shaping is False and preset("default").task.soc_shaping is True
 
 
 def test_td3_is_a_small_diff_of_ddpg():
@@ -241,7 +245,7 @@ def test_tiny_combo_training_with_the_real_empc():
     pytest.importorskip("controllers.mpc")
     from controllers.runs import run_train
 
-    s = run_train("combo", episodes=2, seed=0, test_days=1, **dict(TINY, validation_days=0))
+    s = run_train("combo", episodes=2, seed=0, test_days=1, **TINY)
     assert s["test_kpis"]["slots"] == 48 and np.isfinite(s["test_kpis"]["cost_rs"])
 
 
@@ -252,8 +256,10 @@ def test_combo_empc_energy_option_reaches_the_empc_and_old_configs_load_as_kwh(s
     old = TaskConfig(task="combo").to_dict()
     del old["empc_energy"]  # a config.json written before the field existed
     assert TaskConfig(**old).empc_energy == "kwh"
+    from controllers.policy import combo_empc
+
     for energy in ("kwh", "priced"):
-        task = make_task(summer, TaskConfig(task="combo", empc_energy=energy))
+        task = make_task(summer, TaskConfig(task="combo", empc_energy=energy), combo_empc)
         task.reset(2, seed=0)
         assert all(isinstance(e, HvacEmpc) and e.energy == energy and e.battery_mode == "idle" for e in task.empcs)
     with pytest.raises(ValueError, match="task.empc_energy must be one of"):
@@ -268,8 +274,7 @@ def test_combo_priced_agent_records_its_energy_term_and_loads_by_name(tmp_path, 
     from controllers.runs import run_train
 
     out = tmp_path / "combo-priced"
-    run_train("combo-priced", episodes=1, seed=0, out=str(out), empc_factory=FakeEmpc, test_days=0,
-              **dict(TINY, validation_days=0))
+    run_train("combo-priced", episodes=1, seed=0, out=str(out), empc_factory=FakeEmpc, test_days=0, **TINY)
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["agent"] == "combo-priced" and cfg["task"]["task"] == "combo"
     assert cfg["task"]["empc_energy"] == "priced"

@@ -1,51 +1,28 @@
-"""Gymnasium environments over the twin: one building (:class:`MicrogridEnv`) and a batch of buildings
-stepped together by the vectorised plant (:class:`MicrogridVectorEnv`).
+"""The learning problem as Gymnasium environments: one building (:class:`MicrogridEnv`) and a batch of
+buildings stepped together by the vectorised plant (:class:`MicrogridVectorEnv`), over one
+implementation (:class:`EnvCore`). The task - observation, action map, reward - is ``twin/tasks.py``'s,
+chosen by keyword options; the defaults are the task cotwin's shipped agents learn, and cotwin's trainers
+learn through the vector form. ``docs/learning.md`` documents the spaces, the reward and the episodes.
 
-## Action space
-``Box(-1, 1, (2 + n,))``, mapped linearly:
+Ids: ``cotwin/Microgrid-v0`` (scenario ``kolkata-summer``) and ``cotwin/MicrogridPaper-v0`` (``paper``),
+each with a vector entry point, so ``gym.make_vec`` works in every vectorisation mode.
 
-======== ======================== ===========================================================
-index    meaning                  mapping
-======== ======================== ===========================================================
-0        battery power            a > 0: a * max_charge_kw (charge); a < 0: a * max_discharge_kw
-1        generator command        (a + 1) / 2 * rated_kw; below half the minimum load it is off
-2..n+1   zone airflows            min_flow + (a + 1) / 2 * (max_flow - min_flow) [kg/s]
-======== ======================== ===========================================================
+Options (keywords of both classes, of ``gym.make`` and of ``gym.make_vec``)
+---------------------------------------------------------------------------
+``scenario``: a shipped scenario's name, a TOML path or a :class:`~twin.scenario.Scenario`.
+``split``: ``train`` (default), ``validation`` or ``test``: the scenario's disjoint day sets; an episode
+never leaves its split, and a date outside it is an error. ``episode_days``: consecutive days of the split
+per episode (default 1); the plant's state carries across midnight within an episode, so an episode over
+the test days reproduces ``cotwin simulate``. ``randomize_initial``: perturb the initial zone temperatures
+and SOC (default: on the train split only). ``forecast_error``: override the scenario's forecast error.
+``empc_factory``: the eMPC builder, for ``task="combo"``. Every other keyword is a task option
+(:class:`~twin.tasks.TaskConfig`: ``task``, ``layout``, ``features``, ``normalize``, ``reward``,
+``comfort_weight_rs_per_kh``, ``soc_shaping``, ``battery_mode``, ...); an unknown one is an error.
 
-## Observation space
-``Box(-1000, 1000, (n + 15,))``, float32, physical units (no hidden scaling):
-
-======== =========================================== =========
-index    observation                                 unit
-======== =========================================== =========
-0..n-1   zone temperatures                           C
-n        outdoor temperature                         C
-n+1      battery SOC                                 -
-n+2      generator output / rated                    -
-n+3      buying price of this slot                   Rs/kWh
-n+4      mean forecast price of the next 6 h         Rs/kWh
-n+5      sin of the time of day                      -
-n+6      cos of the time of day                      -
-n+7      comfort band lower bound now                C
-n+8      comfort band upper bound now                C
-n+9      grid available now (1) or islanded (0)      -
-n+10     forecast PV of this slot                    kW
-n+11     forecast non-HVAC load of this slot         kW
-n+12     forecast outdoor temperature in 3 h         C
-n+13     occupied now (1) or not (0)                 -
-n+14     slots until occupied (a day if none today)  slots
-======== =========================================== =========
-
-## Reward
-``-(cost_rs + comfort_weight_rs_per_kh * discomfort_kh + unserved_penalty_rs_per_kwh * unserved_kwh)``
-per slot: the slot's energy cost (import - export revenue + fuel), the slot's thermal discomfort summed
-over zones (trapezoid of the band violation), and any unserved energy.
-
-## Episodes
-A random date of the scenario's training days (``split="train"``) or test days, from its initial state
-(optionally perturbed), a day of slots (48 of 30 minutes);
-the end of the day is a **truncation** (``terminated`` is always False),
-so bootstrapping goes on through it.
+Episodes end by **truncation** only (``terminated`` is always False): the end of the last day is not a
+terminal state, and bootstrapping goes on through it (the final observation, at 00:00 of the next day,
+is returned by :class:`MicrogridEnv` and in ``infos["final_obs"]`` by the vector form, which resets all
+its buildings in the same step: ``AutoresetMode.SAME_STEP``).
 """
 
 from __future__ import annotations
@@ -59,199 +36,285 @@ from gymnasium import spaces
 from .forecast import Forecaster
 from .plant import Command, PlantState, step_slot
 from .scenario import Scenario, load_scenario
+from .sim import observation_of
+from .tasks import Context, TaskConfig, make_task
 from .world import World
 
-__all__ = ["MicrogridEnv", "MicrogridVectorEnv", "BatchCore", "ActionMap", "register_envs", "OBS_EXTRA"]
+__all__ = ["MicrogridEnv", "MicrogridVectorEnv", "EnvCore", "split_days", "register_envs", "SPLITS"]
 
-OBS_EXTRA = 15
-
-
-class ActionMap:
-    """Normalised actions in [-1, 1] <-> physical setpoints, for a scenario's plant."""
-
-    def __init__(self, scenario: Scenario):
-        p = scenario.params
-        self.n = p.n_zones
-        self.bt, self.ds, self.hv = p.battery, p.diesel, p.hvac
-
-    def to_command(self, action: np.ndarray) -> Command:
-        a = np.clip(np.nan_to_num(np.asarray(action, float), nan=0.0), -1.0, 1.0)
-        if a.ndim == 1:
-            a = a[None, :]
-        bat = np.where(a[:, 0] >= 0, a[:, 0] * self.bt.max_charge_kw, a[:, 0] * self.bt.max_discharge_kw)
-        dg = 0.5 * (a[:, 1] + 1.0) * self.ds.rated_kw
-        frac = 0.5 * (a[:, 2:] + 1.0)
-        flow = self.hv.flow_lo + frac * (self.hv.flow_hi - self.hv.flow_lo)
-        return Command(flow, bat, dg)
-
-    def from_command(self, flow_kg_s, battery_kw, dg_kw) -> np.ndarray:
-        span = np.where(self.hv.flow_hi > self.hv.flow_lo, self.hv.flow_hi - self.hv.flow_lo, 1.0)
-        f = 2.0 * (np.asarray(flow_kg_s, float) - self.hv.flow_lo) / span - 1.0
-        b = battery_kw / self.bt.max_charge_kw if battery_kw >= 0 else battery_kw / self.bt.max_discharge_kw
-        g = 2.0 * dg_kw / self.ds.rated_kw - 1.0
-        return np.clip(np.concatenate([[b, g], f]), -1.0, 1.0)
+SPLITS = ("train", "validation", "test")
+_DAY = dt.timedelta(days=1)
+#: the episode figures reported at an episode's end (``info["episode"]``)
+EPISODE_KEYS = ("r", "l", "cost_rs", "total_cost_rs", "tdis_kh", "unserved_kwh", "objective_rs")
 
 
-class BatchCore:
-    """A batch of buildings, each on its own date, stepped together: the closed loop under both
-    environments. Public for training loops that need more than the Gymnasium API gives, e.g. the
-    end-of-day state before the vector environment's automatic reset: ``reset(rng, dates)``,
-    ``observe(at_midnight)``, ``step(action) -> (reward, truncated, SlotResult, discomfort_kh)``,
-    ``days`` (the dates episodes draw from), ``world``, ``state``."""
+def split_days(scenario: Scenario, split: str) -> list[dt.date]:
+    """The days of a split of the scenario (train, validation or test)."""
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+    days = list({"train": scenario.train_days, "validation": scenario.validation_days,
+                 "test": scenario.test_days}[split])
+    if not days:
+        raise ValueError(f"scenario {scenario.name!r} has no {split} days (see [days] in its TOML)")
+    return days
 
-    def __init__(self, scenario: Scenario, n: int, split: str, comfort_weight: float, unserved_penalty: float,
-                 randomize_initial: bool, forecast_error: str | None):
-        if split not in ("train", "test"):
-            raise ValueError(f"split must be 'train' or 'test', got {split!r}")
-        self.scenario = scenario
-        self.p = scenario.params
-        self.n = n
-        self.days = list(scenario.train_days if split == "train" else scenario.test_days)
-        self.world = World(scenario)
-        self.world.prefetch(self.days + [self.days[-1] + dt.timedelta(days=1)])
+
+def _as_date(value) -> dt.date:
+    if isinstance(value, dt.date):
+        return value
+    try:
+        return dt.date.fromisoformat(str(value))
+    except ValueError:
+        raise ValueError(f"options['date'] must be a date or YYYY-MM-DD, got {value!r}") from None
+
+
+class EnvCore:
+    """``num_envs`` buildings, each on its own episode of ``episode_days`` consecutive days of a split, all
+    at the same slot, stepped together by the batched plant; the task turns the plant's state and the
+    exogenous values into observations, actions into setpoints and slots into rewards.
+
+    The exogenous values of each (date, slot) are computed once, from the same observation and forecast a
+    controller gets under ``simulate`` (:func:`twin.sim.observation_of`, :class:`twin.forecast.Forecaster`).
+    """
+
+    def __init__(self, scenario: str | Scenario, num_envs: int = 1, *, split: str = "train",
+                 episode_days: int = 1, randomize_initial: bool | None = None, forecast_error: str | None = None,
+                 empc_factory=None, **task_options):
+        sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
+        if not (isinstance(num_envs, (int, np.integer)) and num_envs >= 1):
+            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        self.scenario, self.params = sc, sc.params
+        self.n = int(num_envs)
+        self.split = split
+        self.days = split_days(sc, split)
+        if not (isinstance(episode_days, (int, np.integer)) and 1 <= episode_days <= len(self.days)):
+            raise ValueError(f"episode_days must be an integer in [1, {len(self.days)}] (the {split} days of "
+                             f"{sc.name!r}), got {episode_days!r}")
+        self.episode_days = int(episode_days)
+        self.randomize = (split == "train") if randomize_initial is None else bool(randomize_initial)
+        self.cfg = TaskConfig.from_options(task_options)
+        self.task = make_task(sc, self.cfg, empc_factory)
+        self.world = World(sc)
+        self.world.prefetch(sorted(set(self.days) | {d + k * _DAY for d in self.days for k in (1, 2)}))
         self.forecaster = Forecaster(self.world, error=forecast_error)
-        self.actions = ActionMap(scenario)
-        self.comfort_weight = float(comfort_weight)
-        self.unserved_penalty = float(unserved_penalty)
-        self.randomize = randomize_initial
-        self.slot = 0
-        self.dates: list[dt.date] = [self.days[0]] * n
+        self.horizon = self.task.horizon
+        self.spd = self.params.slots_per_day
+        self._ids: dict[dt.date, int] = {}
+        self._table = np.empty((0, self.spd, 0))
+        self._blank = PlantState(np.zeros((1, sc.n_zones)), np.zeros(1), np.zeros(1))
+        self.task.reset(self.n, None)
+        self.start = np.zeros(self.n, int)
+        self.day, self.slot, self.done = 0, 0, True
         self.state: PlantState | None = None
+        self.obs_dates: list[dt.date] = []
 
-    @property
-    def obs_dim(self) -> int:
-        return self.p.n_zones + OBS_EXTRA
+    # ---- exogenous values, once per (date, slot) ----
+    def _exo_rows(self, dates: list[dt.date], slot: int) -> np.ndarray:
+        missing = [d for d in dict.fromkeys(dates) if d not in self._ids]
+        if missing:
+            rows = []
+            for d in missing:
+                rows.append(np.stack([self.task.exogenous(
+                    observation_of(self.world, self.params, d, k, self._blank, 0, None),
+                    self.forecaster.forecast(d, k, self.horizon)) for k in range(self.spd)]))
+                self._ids[d] = len(self._ids)
+            new = np.stack(rows)
+            self._table = new if self._table.size == 0 else np.concatenate([self._table, new])
+        return self._table[[self._ids[d] for d in dates], slot]
 
-    def reset(self, rng: np.random.Generator, dates=None) -> None:
-        ini = self.scenario.initial
-        nz = self.p.n_zones
+    def dates(self) -> list[dt.date]:
+        """Each building's date now."""
+        return [self.days[i + self.day] for i in self.start]
+
+    def _context(self, dates, slot, hvac_kw) -> Context:
+        st, last = self.state, self.last
+
+        def views(b):
+            return (observation_of(self.world, self.params, dates[b], slot, st, b, last),
+                    self.forecaster.forecast(dates[b], slot, self.horizon))
+
+        return Context(st.zone_temperature_c, st.soc, hvac_kw, self._exo_rows(dates, slot), views)
+
+    # ---- episodes ----
+    def valid_starts(self) -> list[dt.date]:
+        return self.days[:len(self.days) - self.episode_days + 1]
+
+    def reset(self, rng: np.random.Generator, dates=None, seed: int | None = None) -> None:
+        """New episodes for all buildings: from ``dates`` (one start date per building) or random ones."""
+        starts = self.valid_starts()
         if dates is None:
-            dates = [self.days[int(i)] for i in rng.integers(len(self.days), size=self.n)]
-        self.dates = list(dates)
+            self.start = rng.integers(len(starts), size=self.n)
+        else:
+            idx = {d: i for i, d in enumerate(starts)}
+            bad = [d for d in dates if d not in idx]
+            if bad:
+                raise ValueError(
+                    f"date {bad[0].isoformat()} is not a start day of the {self.split} split of "
+                    f"{self.scenario.name!r}: {len(self.days)} days {self.days[0]} to {self.days[-1]}, an "
+                    f"episode of {self.episode_days} day(s) starts from {starts[0]} to {starts[-1]}")
+            self.start = np.array([idx[d] for d in dates])
+        ini, p = self.scenario.initial, self.params
         t0 = np.tile(np.asarray(ini.zone_temperature_c, float), (self.n, 1))
         soc0 = np.full(self.n, ini.soc)
         if self.randomize:
-            t0 = t0 + rng.uniform(-1.5, 1.5, size=(self.n, 1)) + rng.normal(0, 0.3, size=(self.n, nz))
-            bt = self.p.battery
+            t0 = t0 + rng.uniform(-1.5, 1.5, size=(self.n, 1)) + rng.normal(0, 0.3, size=(self.n, p.n_zones))
+            bt = p.battery
             soc0 = rng.uniform(bt.soc_min + 0.1, bt.soc_max - 0.1, size=self.n)
         self.state = PlantState(t0, soc0, np.full(self.n, ini.dg_power_kw))
-        self.slot = 0
+        self.last = None
+        self.day, self.slot, self.done = 0, 0, False
+        for b in range(self.n):
+            self.task.reset_one(b, seed)
+        self.obs_dates = self.dates()
+        self.ctx = self._context(self.obs_dates, 0, np.zeros(self.n))
+        self.totals = {k: np.zeros(self.n) for k in EPISODE_KEYS}
 
-    def observe(self, at_midnight: bool = False) -> np.ndarray:
-        """Observations now; ``at_midnight``: after the last slot, at slot 0 of the next dates."""
-        nz, k = self.p.n_zones, self.slot
-        dates = self.dates
-        if at_midnight:
-            k, dates = 0, [d + dt.timedelta(days=1) for d in self.dates]
-        out = np.empty((self.n, self.obs_dim), np.float32)
-        hour = k * self.p.slot_s / 3600.0
-        six_h, three_h, day_slots = self.p.slots_in(6.0), self.p.slots_in(3.0), float(self.p.slots_per_day)
-        for b, date in enumerate(dates):
-            day = self.world.day(date)
-            fc = self.forecaster.forecast(date, k, six_h)
-            occ_today = np.nonzero(day.occupied[k:])[0]
-            out[b, :nz] = self.state.zone_temperature_c[b]
-            out[b, nz:] = (
-                day.outdoor_c[k * self.p.substeps], self.state.soc[b],
-                self.state.dg_power_kw[b] / self.p.diesel.rated_kw,
-                day.price_rs_per_kwh[k], fc.price_rs_per_kwh.mean(), np.sin(2 * np.pi * hour / 24),
-                np.cos(2 * np.pi * hour / 24), day.comfort_lower_c[k], day.comfort_upper_c[k],
-                float(day.grid_available[k]), fc.pv_kw[0], fc.non_hvac_kw[0], fc.outdoor_c[min(three_h, six_h - 1)],
-                float(day.occupied[k]), float(occ_today[0]) if occ_today.size else day_slots,
-            )
-        return out
+    def observe(self) -> np.ndarray:
+        """(B, *obs_shape) observations now (after the last slot of an episode: at 00:00 of the next day)."""
+        return self.task.observe(self.ctx)
 
-    def step(self, action: np.ndarray):
-        cmd = self.actions.to_command(action)
-        inputs = self.world.slot_inputs(self.dates, self.slot)
-        start = self.state
-        self.state, res = step_slot(self.p, start, cmd, inputs)
-        slot_h = self.p.slot_s / 3600.0
-        disc = res.discomfort_kh.sum(axis=1)
-        unserved = res.unserved_kw * slot_h
-        reward = -(res.cost_rs + self.comfort_weight * disc + self.unserved_penalty * unserved)
+    def step(self, actions):
+        """Apply actions for the current slot; returns (agent rewards (B, agents), truncated, SlotResult)."""
+        if self.done:
+            raise RuntimeError("the episode is over: call reset() first")
+        ctx, dates = self.ctx, self.dates()
+        flow, bat, dg = self.task.setpoints(actions, ctx)
+        inputs = self.world.slot_inputs(dates, self.slot)
+        self.state, res = step_slot(self.params, self.state, Command(flow, bat, dg), inputs)
+        self.last = res
         self.slot += 1
-        truncated = self.slot >= self.p.slots_per_day
-        return reward, truncated, res, disc
+        if self.slot == self.spd:
+            self.slot = 0
+            self.day += 1
+        truncated = self.day == self.episode_days
+        nxt_dates = [d + _DAY for d in dates] if truncated else self.dates() if self.slot == 0 else dates
+        self.obs_dates = nxt_dates
+        self.ctx = self._context(nxt_dates, self.slot, res.hvac_kw)
+        rewards = self.task.rewards(res, ctx, self.ctx)
+        t = self.totals
+        t["r"] += rewards.sum(axis=1)
+        t["l"] += 1
+        t["cost_rs"] += res.cost_rs
+        t["total_cost_rs"] += res.total_cost_rs
+        t["tdis_kh"] += res.discomfort_kh.sum(axis=1)
+        t["unserved_kwh"] += res.unserved_kw * self.params.slot_h
+        t["objective_rs"] += self.task.objective_rs(res)
+        self.done = truncated
+        return rewards, truncated, res
+
+
+def _start_dates(options: dict | None, n: int) -> list[dt.date] | None:
+    if not options:
+        return None
+    unknown = set(options) - {"date"}
+    if unknown:
+        raise ValueError(f"unknown reset option(s) {sorted(unknown)}; known: ['date']")
+    d = options["date"]
+    if isinstance(d, (list, tuple, np.ndarray)):
+        if len(d) != n:
+            raise ValueError(f"options['date'] must be one date or {n} dates (one per environment), got {len(d)}")
+        return [_as_date(x) for x in d]
+    return [_as_date(d)] * n
+
+
+def _spaces(task) -> tuple[spaces.Box, spaces.Box]:
+    lo, hi = task.bounds()
+    shape = task.obs_shape
+    obs = spaces.Box(np.broadcast_to(lo, shape).astype(np.float32), np.broadcast_to(hi, shape).astype(np.float32),
+                     shape, np.float32)
+    return spaces.Box(-1.0, 1.0, task.act_shape, np.float32), obs
 
 
 class MicrogridEnv(gym.Env):
-    """One building over one day per episode (see the module docstring for spaces and reward)."""
+    """One building; an episode is ``episode_days`` consecutive days of the split (see the module docstring).
+
+    ``info`` holds the slot's plant outputs (every :class:`~twin.plant.SlotResult` field for this building:
+    costs [Rs], powers [kW], ``discomfort_kh`` per zone [K h], ...), ``agent_rewards`` (the reward of each
+    agent sharing the policy; they sum to the reward), ``objective_rs`` (the unscaled, unshaped total cost
+    plus W times discomfort), ``date`` and ``slot`` of the next observation; at the episode's end also
+    ``episode`` (its return ``r``, length ``l`` and its cost, total cost, tdis, unserved energy, objective).
+    """
 
     metadata = {"render_modes": []}
 
-    def __init__(self, scenario: str | Scenario = "kolkata-summer", *, split: str = "train",
-                 comfort_weight_rs_per_kh: float = 10.0, unserved_penalty_rs_per_kwh: float = 50.0,
-                 randomize_initial: bool = True, forecast_error: str | None = None):
+    def __init__(self, scenario: str | Scenario = "kolkata-summer", **options):
         super().__init__()
-        sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
-        self.core = BatchCore(sc, 1, split, comfort_weight_rs_per_kh, unserved_penalty_rs_per_kwh,
-                          randomize_initial, forecast_error)
-        n = sc.n_zones
-        self.action_space = spaces.Box(-1.0, 1.0, (2 + n,), np.float32)
-        self.observation_space = spaces.Box(-1000.0, 1000.0, (self.core.obs_dim,), np.float32)
+        self.core = EnvCore(scenario, 1, **options)
+        self.task = self.core.task
+        self.action_space, self.observation_space = _spaces(self.task)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        dates = None
-        if options and "date" in options:
-            d = options["date"]
-            dates = [dt.date.fromisoformat(d) if isinstance(d, str) else d]
-        self.core.reset(self.np_random, dates)
-        return self.core.observe()[0], {"date": self.core.dates[0].isoformat()}
+        self.core.reset(self.np_random, _start_dates(options, 1), seed)
+        return self.core.observe()[0], {"date": self.core.obs_dates[0].isoformat(), "slot": 0}
 
     def step(self, action):
-        reward, truncated, res, disc = self.core.step(np.asarray(action, float)[None, :])
-        info = {k: (v[0] if np.ndim(v) == 1 else v[0].copy()) for k, v in res.as_dict().items()}
-        info["discomfort_kh"] = float(disc[0])
-        obs = self.core.observe(at_midnight=truncated)[0]
-        return obs, float(reward[0]), False, bool(truncated), info
+        rewards, truncated, res = self.core.step(np.asarray(action, float)[None])
+        info = {k: v[0] for k, v in res.as_dict().items()}
+        info["agent_rewards"] = rewards[0]
+        info["objective_rs"] = float(self.task.objective_rs(res)[0])
+        c = self.core
+        info["date"] = c.obs_dates[0].isoformat()
+        info["slot"] = c.slot
+        if truncated:
+            info["episode"] = {k: float(v[0]) for k, v in c.totals.items()}
+        return c.observe()[0], float(rewards[0].sum()), False, bool(truncated), info
 
 
 class MicrogridVectorEnv(gym.vector.VectorEnv):
-    """``num_envs`` buildings stepped together by the batched plant; all episodes end together at midnight
-    and reset in the same step (the final observations are in ``infos["final_obs"]``)."""
+    """``num_envs`` buildings stepped together by the batched plant. All episodes have the same length and
+    end together; the vector environment then resets them in the same step (``AutoresetMode.SAME_STEP``):
+    the observations returned are the new episodes' first ones, the final observations are in
+    ``infos["final_obs"]`` and the episodes' figures in ``infos["final_info"]["episode"]`` (each key with
+    its ``_key`` mask, as Gymnasium's vector environments do). ``infos`` also holds every slot output of
+    :class:`~twin.plant.SlotResult` per building, ``agent_rewards`` (B, agents) and ``objective_rs``."""
 
-    metadata = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
+    metadata = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP, "render_modes": []}
 
-    def __init__(self, num_envs: int, scenario: str | Scenario = "kolkata-summer", *, split: str = "train",
-                 comfort_weight_rs_per_kh: float = 10.0, unserved_penalty_rs_per_kwh: float = 50.0,
-                 randomize_initial: bool = True, forecast_error: str | None = None):
-        sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
-        self.core = BatchCore(sc, num_envs, split, comfort_weight_rs_per_kh, unserved_penalty_rs_per_kwh,
-                          randomize_initial, forecast_error)
-        self.num_envs = num_envs
-        n = sc.n_zones
-        self.single_action_space = spaces.Box(-1.0, 1.0, (2 + n,), np.float32)
-        self.single_observation_space = spaces.Box(-1000.0, 1000.0, (self.core.obs_dim,), np.float32)
-        self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
-        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)
+    def __init__(self, num_envs: int = 1, scenario: str | Scenario = "kolkata-summer", **options):
+        self.core = EnvCore(scenario, num_envs, **options)
+        self.task = self.core.task
+        self.num_envs = self.core.n
+        self.single_action_space, self.single_observation_space = _spaces(self.task)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, self.num_envs)
+        self.render_mode = None
         self._rng = np.random.default_rng()
+        self._seed = None
+        self._mask = np.ones(self.num_envs, bool)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         if seed is not None:
             self._rng = np.random.default_rng(seed)
-        self.core.reset(self._rng)
-        return self.core.observe(), {"date": np.array([d.isoformat() for d in self.core.dates])}
+            self._seed = seed
+        self.core.reset(self._rng, _start_dates(options, self.num_envs), self._seed)
+        return self.core.observe(), {"date": np.array([d.isoformat() for d in self.core.dates()]),
+                                     "_date": self._mask}
 
     def step(self, actions):
-        reward, truncated, res, disc = self.core.step(np.asarray(actions, float))
-        infos = {"cost_rs": res.cost_rs, "discomfort_kh": disc, "unserved_kw": res.unserved_kw}
+        c = self.core
+        rewards, truncated, res = c.step(np.asarray(actions, float).reshape((self.num_envs,) + self.task.act_shape))
+        infos = {}
+        for k, v in res.as_dict().items():
+            infos[k], infos["_" + k] = v, self._mask
+        infos["agent_rewards"], infos["_agent_rewards"] = rewards, self._mask
+        infos["objective_rs"], infos["_objective_rs"] = self.task.objective_rs(res), self._mask
         if truncated:
-            infos["final_obs"] = self.core.observe(at_midnight=True)
-            self.core.reset(self._rng)
-        obs = self.core.observe()
+            infos["final_obs"], infos["_final_obs"] = c.observe(), self._mask
+            infos["final_info"] = {"episode": {k: v.copy() for k, v in c.totals.items()}, "_episode": self._mask}
+            infos["_final_info"] = self._mask
+            c.reset(self._rng, None, self._seed)
         trunc = np.full(self.num_envs, truncated)
-        return obs, reward.astype(np.float64), np.zeros(self.num_envs, bool), trunc, infos
+        return c.observe(), rewards.sum(axis=1), np.zeros(self.num_envs, bool), trunc, infos
 
 
 def register_envs() -> None:
-    """Register ``cotwin/Microgrid-v0`` (default scenario) and ``cotwin/MicrogridPaper-v0``."""
-    if "cotwin/Microgrid-v0" not in gym.registry:
-        gym.register("cotwin/Microgrid-v0", entry_point="twin.env:MicrogridEnv", max_episode_steps=48,
-                     vector_entry_point="twin.env:MicrogridVectorEnv")
-        gym.register("cotwin/MicrogridPaper-v0", entry_point="twin.env:MicrogridEnv", max_episode_steps=48,
-                     kwargs={"scenario": "paper"})
+    """Register ``cotwin/Microgrid-v0`` (kolkata-summer) and ``cotwin/MicrogridPaper-v0`` (paper), each with
+    its vector entry point. No ``max_episode_steps``: the environment truncates its own episodes."""
+    for env_id, kwargs in (("cotwin/Microgrid-v0", {}), ("cotwin/MicrogridPaper-v0", {"scenario": "paper"})):
+        if env_id not in gym.registry:
+            gym.register(env_id, entry_point="twin.env:MicrogridEnv", vector_entry_point="twin.env:MicrogridVectorEnv",
+                         kwargs=kwargs)
 
 
 register_envs()

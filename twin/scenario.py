@@ -208,7 +208,12 @@ class Scenario:
     initial: InitialState
     outages: tuple[Outage, ...]
     train_days: tuple[dt.date, ...]
+    """Days a learning agent trains on (the validation days are not among them)."""
     test_days: tuple[dt.date, ...]
+    """Held-out days every comparison reports on; never used to train or to select."""
+    validation_days: tuple[dt.date, ...] = ()
+    """Held-out days for model selection and design choices (``[days] validation``: a number N, the last N
+    days of ``train``, or dates); disjoint from both other splits."""
     source: str = ""
     raw: dict = field(default_factory=dict, repr=False, compare=False)
 
@@ -341,6 +346,8 @@ Days = Union[Annotated[list[dt.date], Meta(min_length=1, max_length=36_600)], Da
 class DaysTable(msgspec.Struct, forbid_unknown_fields=True):
     train: Days
     test: Days
+    #: the last N days of ``train`` held out for validation, or dates of their own
+    validation: Union[Annotated[int, Meta(ge=0, le=36_600)], Days] = 0  # noqa: UP007
 
 
 class OutageTable(msgspec.Struct, forbid_unknown_fields=True):
@@ -645,16 +652,28 @@ def scenario_from_dict(data: dict, *, name: str = "custom", source: str = "", bu
     if t.days is UNSET:
         raise ScenarioError(f"scenario {name!r}: [days] is missing (train and test days)")
     train, test = _day_list(t.days.train, "days.train", name), _day_list(t.days.test, "days.test", name)
+    val_spec = t.days.validation
+    if isinstance(val_spec, int):  # the last N days of the train range are held out for validation
+        if not val_spec < len(train):
+            raise ScenarioError(f"scenario {name!r}: days.validation must be a number of days below the "
+                                f"{len(train)} of days.train, or dates, got {val_spec!r}")
+        validation = train[len(train) - val_spec:] if val_spec else ()
+        train = train[:len(train) - val_spec]
+    else:
+        validation = _day_list(val_spec, "days.validation", name)
     for label, days in (("days.train", train), ("days.test", test)):
         if not days:
             raise ScenarioError(f"scenario {name!r}: {label} must hold at least one day, got none")
-    overlap = sorted(set(train) & set(test))
-    if overlap:
-        raise ScenarioError(f"scenario {name!r}: days.train and days.test must be disjoint, both hold "
-                            f"{[d.isoformat() for d in overlap[:5]]}")
+    for (la, da), (lb, db) in ((("train", train), ("test", test)), (("train", train), ("validation", validation)),
+                               (("validation", validation), ("test", test))):
+        overlap = sorted(set(da) & set(db))
+        if overlap:
+            raise ScenarioError(f"scenario {name!r}: days.{la} and days.{lb} must be disjoint, both hold "
+                                f"{[d.isoformat() for d in overlap[:5]]}")
     return Scenario(name=name, description=description, params=params, site=site, loads=loads, comfort=comfort,
                     price=price, weather=weather, forecast=forecast, sensors=sensors, initial=initial,
-                    outages=tuple(outages), train_days=train, test_days=test, source=source, raw=raw)
+                    outages=tuple(outages), train_days=train, test_days=test, validation_days=validation,
+                    source=source, raw=raw)
 
 
 def building_table(b: BuildingParams) -> dict:
