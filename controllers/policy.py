@@ -135,9 +135,13 @@ def _sb3(path: Path) -> Callable:
 
 
 def _torchscript(path: Path) -> Callable:
+    import warnings
+
     import torch
 
-    module = torch.jit.load(str(path), map_location="cpu")
+    with warnings.catch_warnings():  # TorchScript is deprecated in torch 2.x, still the portable format here
+        warnings.simplefilter("ignore", DeprecationWarning)
+        module = torch.jit.load(str(path), map_location="cpu")
     module.eval()
 
     def act(obs):

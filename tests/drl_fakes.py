@@ -31,3 +31,17 @@ class FakeEmpc:
         flow = np.asarray(self.params.hvac.flow_hi) * frac
         self.diagnostics = {"solve_ms": 0.0, "status": "fake"}
         return Setpoints(flow, 0.0, 0.0)
+
+
+def tanh_policy(obs):
+    """An outside policy on the default env's spaces (obs (7, 58) -> action (7, 2)): any deterministic
+    function of the observation."""
+    return np.tanh(0.7 * np.asarray(obs)[:, :2])
+
+
+def central_policy(obs):
+    """An outside policy for the central layout, which it declares in ``env_options``."""
+    return np.tanh(np.asarray(obs)[:8] - 0.5)
+
+
+central_policy.env_options = {"layout": "central"}
