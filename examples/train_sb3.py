@@ -25,8 +25,9 @@ import gymnasium as gym
 import numpy as np
 
 
-def train(algo: str = "td3", steps: int = 76_800, seed: int = 1, out: str | None = None, scenario: str = "kolkata-summer",
-          eval_every: int = 7_680, env_options: dict | None = None, progress: bool = False) -> dict:
+def train(algo: str = "td3", steps: int = 76_800, seed: int = 1, out: str | None = None,
+          scenario: str = "kolkata-summer", eval_every: int = 7_680, env_options: dict | None = None,
+          progress: bool = False) -> dict:
     """Train SB3 ``algo`` on the environment for ``steps`` env steps; save ``<out>.zip`` (the best on the
     validation days) and ``<out>.zip.env.json`` (the task options); return a summary."""
     import torch

@@ -102,11 +102,13 @@ class EnvCore:
         self._ids: dict[dt.date, int] = {}
         self._table = np.empty((0, self.spd, 0))
         self._blank = PlantState(np.zeros((1, sc.n_zones)), np.zeros(1), np.zeros(1))
+        self._exo_rows(sorted(set(self.days) | {d + _DAY for d in self.days}), 0)  # every date once, now
         self.task.reset(self.n, None)
         self.start = np.zeros(self.n, int)
         self.day, self.slot, self.done = 0, 0, True
         self.state: PlantState | None = None
         self.obs_dates: list[dt.date] = []
+        self._dates, self._dates_day = [], -1
 
     # ---- exogenous values, once per (date, slot) ----
     def _exo_rows(self, dates: list[dt.date], slot: int) -> np.ndarray:
@@ -124,7 +126,10 @@ class EnvCore:
 
     def dates(self) -> list[dt.date]:
         """Each building's date now."""
-        return [self.days[i + self.day] for i in self.start]
+        if self._dates_day != self.day:
+            self._dates = [self.days[i + self.day] for i in self.start.tolist()]
+            self._dates_day = self.day
+        return self._dates
 
     def _context(self, dates, slot, hvac_kw) -> Context:
         st, last = self.state, self.last
@@ -153,6 +158,7 @@ class EnvCore:
                     f"{self.scenario.name!r}: {len(self.days)} days {self.days[0]} to {self.days[-1]}, an "
                     f"episode of {self.episode_days} day(s) starts from {starts[0]} to {starts[-1]}")
             self.start = np.array([idx[d] for d in dates])
+        self._dates_day = -1
         ini, p = self.scenario.initial, self.params
         t0 = np.tile(np.asarray(ini.zone_temperature_c, float), (self.n, 1))
         soc0 = np.full(self.n, ini.soc)

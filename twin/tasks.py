@@ -379,9 +379,10 @@ class Task:
 
     def observe(self, ctx: Context) -> np.ndarray:
         """(B, *obs_shape) float32 observations, normalised if ``cfg.normalize``."""
-        x = self._physical(ctx)
+        x = self._physical(ctx)  # a new array: normalised in place
         if self.cfg.normalize:
-            x = (x - self.ref) / self.scale
+            x -= self.ref
+            x /= self.scale
         x = x.astype(np.float32)
         return x if self.agents > 1 else x[:, 0, :]
 
@@ -395,7 +396,8 @@ class Task:
     # ---- action ----
     def actions(self, action) -> np.ndarray:
         """(B, agents, act_dim) actions in [-1, 1] (NaN taken as 0), from any batch of the action shape."""
-        a = np.clip(np.nan_to_num(np.asarray(action, float), nan=0.0), -1.0, 1.0)
+        a = np.clip(np.asarray(action, float), -1.0, 1.0)  # a new array; +-inf to +-1
+        a[np.isnan(a)] = 0.0
         return a.reshape(-1, self.agents, self.act_dim)
 
     def setpoints(self, action, ctx: Context) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -22,6 +22,9 @@ from .zones import solar_gains_kw
 
 __all__ = ["DayExogenous", "World", "facade_irradiance_w_m2"]
 
+_SLOT_FIELDS = ("outdoor_c", "gains_kw", "non_hvac_kw", "pv_available_kw", "price_rs_per_kwh", "sell_price_rs_per_kwh",
+                "grid_available", "comfort_lower_c", "comfort_upper_c")
+
 
 @dataclass(frozen=True)
 class DayExogenous:
@@ -67,6 +70,7 @@ class World:
         self.scenario = scenario
         self.params = scenario.params
         self._cache: dict[dt.date, DayExogenous] = {}
+        self._slot_tab: dict = {"ids": {}}
         self._outages: dict[dt.date, list[tuple[float, float]]] = {}
         for o in scenario.outages:
             self._outages.setdefault(o.date, []).append((o.start_h, o.end_h))
@@ -143,23 +147,39 @@ class World:
         )
 
     # ---- cutting into slots ----
+    def _slot_table_ids(self, dates) -> np.ndarray:
+        """Rows of the dates in the slot table: each date's inputs cut into slots, once, then gathered."""
+        tab = self._slot_tab
+        missing = [d for d in dict.fromkeys(dates) if d not in tab["ids"]]
+        if missing:
+            spd, s = self.slots_per_day, self.substeps
+            new: dict[str, list] = {}
+            for d in missing:
+                day = self.day(d)
+                tab["ids"][d] = len(tab["ids"])
+                for key, val in (
+                    ("outdoor_c", day.outdoor_c.reshape(spd, s)),
+                    ("gains_kw", (day.solar_gains_kw + day.internal_gains_kw).reshape(spd, s, -1)),
+                    ("non_hvac_kw", day.non_hvac_kw.reshape(spd, s)),
+                    ("pv_available_kw", day.pv_available_kw.reshape(spd, s)),
+                    ("price_rs_per_kwh", day.price_rs_per_kwh), ("sell_price_rs_per_kwh", day.sell_price_rs_per_kwh),
+                    ("grid_available", day.grid_available), ("comfort_lower_c", day.comfort_lower_c),
+                    ("comfort_upper_c", day.comfort_upper_c),
+                ):
+                    new.setdefault(key, []).append(val)
+            for key, rows in new.items():
+                add = np.stack(rows)
+                tab[key] = add if key not in tab else np.concatenate([tab[key], add])
+        return np.array([tab["ids"][d] for d in dates])
+
     def slot_inputs(self, dates, slots) -> SlotInputs:
-        """Plant inputs of one slot for a batch of buildings, building b on ``dates[b]`` at ``slots[b]``."""
-        days = [self.day(d) for d in dates]
-        slots = np.broadcast_to(np.asarray(slots, int), (len(days),))
-        s = self.substeps
-        sl = [slice(k * s, (k + 1) * s) for k in slots]
-        return SlotInputs(
-            outdoor_c=np.stack([d.outdoor_c[q] for d, q in zip(days, sl, strict=True)]),
-            gains_kw=np.stack([d.solar_gains_kw[q] + d.internal_gains_kw[q] for d, q in zip(days, sl, strict=True)]),
-            non_hvac_kw=np.stack([d.non_hvac_kw[q] for d, q in zip(days, sl, strict=True)]),
-            pv_available_kw=np.stack([d.pv_available_kw[q] for d, q in zip(days, sl, strict=True)]),
-            price_rs_per_kwh=np.array([d.price_rs_per_kwh[k] for d, k in zip(days, slots, strict=True)]),
-            sell_price_rs_per_kwh=np.array([d.sell_price_rs_per_kwh[k] for d, k in zip(days, slots, strict=True)]),
-            grid_available=np.array([d.grid_available[k] for d, k in zip(days, slots, strict=True)]),
-            comfort_lower_c=np.array([d.comfort_lower_c[k] for d, k in zip(days, slots, strict=True)]),
-            comfort_upper_c=np.array([d.comfort_upper_c[k] for d, k in zip(days, slots, strict=True)]),
-        )
+        """Plant inputs of one slot for a batch of buildings, building b on ``dates[b]`` at ``slots[b]``
+        (gathered from each date's inputs cut into slots once: a training batch has many buildings on few
+        dates)."""
+        ids = self._slot_table_ids(dates)
+        k = np.broadcast_to(np.asarray(slots, int), ids.shape)
+        tab = self._slot_tab
+        return SlotInputs(**{key: tab[key][ids, k] for key in _SLOT_FIELDS})
 
     def horizon(self, date: dt.date, slot: int, horizon: int) -> dict[str, np.ndarray]:
         """The true slot-mean series over ``horizon`` slots from (``date``, ``slot``), across midnight.
