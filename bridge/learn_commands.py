@@ -70,12 +70,13 @@ def cmd_compare(args) -> int:
     if args.front:
         return _front(args)
     res = run_compare(args.scenario, args.controllers, days=args.days, seed=args.seed, out=args.out,
-                      progress=not args.json and sys.stderr.isatty(), options=options)
+                      progress=not args.json and sys.stderr.isatty(), options=options, split=args.split)
     if args.json:
         print(json.dumps(public_result(res), default=str))
         return 0 if res["kpis"] else 1
     d = res["dates"]
-    print(format_paper_table(res["paper_table"], f"cotwin compare: scenario {args.scenario}, {len(d)} test day(s) "
+    print(format_paper_table(res["paper_table"], f"cotwin compare: scenario {args.scenario}, {len(d)} {args.split} "
+                                                 f"day(s) "
                                                  f"{d[0]} to {d[-1]}, seed {args.seed}\n\nThe paper's table"))
     if res["kpis"]:
         print()
@@ -146,7 +147,9 @@ def add_subcommands(sub, add_controller_args) -> None:
     s = sub.add_parser("compare", help="every controller on the same test days: the paper's table, KPIs, figures")
     s.add_argument("--scenario", default="kolkata-summer")
     s.add_argument("--controllers", default=default_compare(), help=f"comma-separated; {controller_help()}")
-    s.add_argument("--days", type=int, help="number of test days (default all)")
+    s.add_argument("--days", type=int, help="number of days of the split (default all)")
+    s.add_argument("--split", choices=["test", "validation"], default="test",
+                   help="test: the final figures; validation: the days design choices are made on")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--json", action="store_true", help="print one JSON object")
     s.add_argument("--out", help="folder for the tables (Markdown, CSV) and figures (PNG)")

@@ -83,8 +83,9 @@ def _write_csv(path: Path, rows: list[dict], cols: list[str]) -> None:
 
 def run_compare(scenario: str = "kolkata-summer", controllers: str | list[str] | None = None,
                 days: int | None = None, seed: int = 0, out: str | None = None, progress: bool = False,
-                options: dict | None = None, dates: list[dt.date] | None = None) -> dict:
-    """Every controller on the same held-out test days (the first ``days``, or ``dates``).
+                options: dict | None = None, dates: list[dt.date] | None = None, split: str = "test") -> dict:
+    """Every controller on the same held-out days: the first ``days`` of the ``split`` (``test``, the final
+    figures; ``validation``, the days design choices are made on), or ``dates``.
 
     Controllers that are not registered (or have no checkpoint) are skipped and listed under ``missing``.
     Returns ``{"scenario", "dates", "kpis": {name: kpis}, "paper_table": rows, "cost_ratio_to_oracle",
@@ -101,7 +102,7 @@ def run_compare(scenario: str = "kolkata-summer", controllers: str | list[str] |
     names = [c.strip() for c in (controllers.split(",") if isinstance(controllers, str) else controllers) if c.strip()]
     if not names:
         raise ValueError("compare needs at least one controller")
-    run = run_dates(sc, days, dates)
+    run = run_dates(sc, days, dates, split)
     kpis, trajs, missing, timing = {}, {}, {}, {}
     bar = None
     if progress:
@@ -143,7 +144,8 @@ def run_compare(scenario: str = "kolkata-summer", controllers: str | list[str] |
     # rankings use the total cost: energy plus unserved energy at the value of lost load
     oracle = kpis.get("oracle", {}).get("total_cost_rs")
     ratio = {n: (k["total_cost_rs"] / oracle if oracle else None) for n, k in kpis.items()}
-    result = {"scenario": scenario, "dates": [d.isoformat() for d in run], "seed": seed, "kpis": kpis,
+    result = {"scenario": scenario, "split": "dates" if dates is not None else split,
+              "dates": [d.isoformat() for d in run], "seed": seed, "kpis": kpis,
               "paper_table": paper_table(kpis), "cost_ratio_to_oracle": ratio, "missing": missing,
               "timing": timing, "figures": [], "trajectories": trajs}
     if out:
@@ -171,12 +173,14 @@ def write_compare_outputs(result: dict, out: Path, scenario) -> list[str]:
     pcols = ["controller"] + [f"{c}{s}" for c, _, _ in PAPER_COLUMNS for s in ("_mean", "_std")]
     _write_csv(out / "paper_table.csv", ptab, pcols)
     (out / "paper_table.md").write_text(
-        f"Paper's table, scenario {result['scenario']}, test days {result['dates'][0]} to {result['dates'][-1]} "
+        f"Paper's table, scenario {result['scenario']}, {result.get('split', 'test')} days {result['dates'][0]} to "
+        f"{result['dates'][-1]} "
         f"(power: HVAC [kW]; T avg: zone-average temperature [C]; RMSE: the paper's band-violation measure [K], "
         f"19-25 C)\n\n" + _markdown(ptab, pcols))
     rows, cols = kpi_rows(result)
     _write_csv(out / "kpis.csv", rows, cols)
-    (out / "kpis.md").write_text(f"Twin KPIs, scenario {result['scenario']}, {len(result['dates'])} test day(s)\n\n"
+    (out / "kpis.md").write_text(f"Twin KPIs, scenario {result['scenario']}, {len(result['dates'])} "
+                                 f"{result.get('split', 'test')} day(s)\n\n"
                                  + _markdown(rows, cols))
     (out / "compare.json").write_text(json.dumps(public_result(result), indent=2, default=str))
     if not result["trajectories"]:
@@ -221,7 +225,8 @@ def plot_compare(result: dict, out: Path, scenario) -> list[str]:
     for ax in axes[-1]:
         ax.set_xlabel("time [h]")
     axes.flat[n].legend(fontsize=7, loc="upper right")
-    fig.suptitle(f"Zone temperatures, {result['scenario']}, test days from {result['dates'][0]}", fontsize=10)
+    fig.suptitle(f"Zone temperatures, {result['scenario']}, {result.get('split', 'test')} days from "
+                 f"{result['dates'][0]}", fontsize=10)
     fig.tight_layout()
     p = out / "temperatures.png"
     fig.savefig(p, dpi=110)

@@ -25,10 +25,16 @@ __all__ = ["Simulator", "simulate", "run_dates", "observation_of"]
 
 def run_dates(scenario: Scenario, days: int | None = None, dates: Sequence[dt.date] | None = None,
               split: str = "test") -> list[dt.date]:
-    """The dates of a run: ``dates`` if given, else the first ``days`` of the scenario's test (or train) days."""
+    """The dates of a run: ``dates`` if given, else the first ``days`` of the scenario's test (or train, or
+    validation) days."""
     if dates is not None:
         return list(dates)
-    pool = list(scenario.test_days if split == "test" else scenario.train_days)
+    pools = {"test": scenario.test_days, "train": scenario.train_days, "validation": scenario.validation_days}
+    if split not in pools:
+        raise ValueError(f"split must be one of {tuple(pools)}, got {split!r}")
+    pool = list(pools[split])
+    if not pool:
+        raise ValueError(f"scenario {scenario.name!r} has no {split} days")
     if days is None:
         return pool
     if days < 1:
