@@ -47,7 +47,7 @@ def main(argv=None) -> int:
         res = run_compare(args.scenario, [args.reference], dates=test_dates)
         if args.reference in res["kpis"]:
             k = res["kpis"][args.reference]
-            ref.update(cost_rs=k["cost_rs"], tdis_kh=k["tdis_kh"], wall_s=time.perf_counter() - t0)
+            ref.update(cost_rs=k["total_cost_rs"], tdis_kh=k["tdis_kh"], wall_s=time.perf_counter() - t0)
         else:
             print(f"no target: {args.reference} is not available ({res['missing'].get(args.reference)})",
                   file=sys.stderr)
@@ -57,8 +57,9 @@ def main(argv=None) -> int:
 
     def on_eval(row, actor, task_cfg):
         kpis, _ = evaluate_actor(actor, task_cfg, sc, test_dates, seed=args.seed, name=args.agent)
-        hit = target_cost is not None and kpis["cost_rs"] <= target_cost and kpis["tdis_kh"] <= ref["tdis_kh"]
-        rows.append({**row, "test_cost_rs": kpis["cost_rs"], "test_tdis_kh": kpis["tdis_kh"], "meets_target": hit})
+        hit = target_cost is not None and kpis["total_cost_rs"] <= target_cost and kpis["tdis_kh"] <= ref["tdis_kh"]
+        rows.append({**row, "test_cost_rs": kpis["total_cost_rs"], "test_tdis_kh": kpis["tdis_kh"],
+                     "meets_target": hit})
 
     over = {"eval_every": args.eval_every} if args.eval_every else {}
     s = run_train(args.agent, args.scenario, args.episodes, args.seed, args.out, "default", progress=True,
@@ -76,7 +77,7 @@ def main(argv=None) -> int:
     print(head)
     print("-" * len(head))
     for r in rows:
-        print(f"{r['episode']:>8}{r['env_steps']:>11}{r['train_s']:>11.1f}{r['val_cost_rs']:>10.0f}"
+        print(f"{r['episode']:>8}{r['env_steps']:>11}{r['train_s']:>11.1f}{r['val_total_cost_rs']:>10.0f}"
               f"{r['val_tdis_kh']:>10.2f}{r['test_cost_rs']:>11.0f}{r['test_tdis_kh']:>11.2f}"
               f"{'yes' if r['meets_target'] else 'no':>8}")
     print(f"training: {s['env_steps']} env steps with {s['updates']} updates in {s['train_s']:.1f} s "
