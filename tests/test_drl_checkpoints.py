@@ -24,9 +24,26 @@ def _mpc_available() -> bool:
     return True
 
 
-def test_default_scenario_ships_the_four_agents():
-    names = {p.name for p in FOLDERS if p.parent.name == "kolkata-summer"}
-    assert {"ddpg", "td3", "combo", "combo-priced"} <= names, names
+def test_default_and_outage_scenarios_ship_the_four_agents():
+    for scenario in ("kolkata-summer", "kolkata-outage"):
+        names = {p.name for p in FOLDERS if p.parent.name == scenario}
+        assert {"ddpg", "td3", "combo", "combo-priced"} <= names, (scenario, names)
+
+
+@pytest.mark.parametrize("folder", FOLDERS, ids=[f"{p.parent.name}/{p.name}" for p in FOLDERS])
+def test_shipped_checkpoint_is_the_one_its_record_describes(folder: Path):
+    """kpis.json records the SHA-256 of actor.pt (what a retraining with the same seed reproduces), the
+    scenario's validation and test days it was evaluated on, and the training's selection."""
+    import hashlib
+
+    rec = json.loads((folder / "kpis.json").read_text())
+    assert rec["actor_sha256"] == hashlib.sha256((folder / "actor.pt").read_bytes()).hexdigest()
+    sc = load_scenario(rec["scenario"])
+    assert rec["validation"]["dates"] == [d.isoformat() for d in sc.validation_days]
+    assert rec["test"]["dates"] == [d.isoformat() for d in sc.test_days]
+    assert rec["training"]["validation_dates"] in ([], rec["validation"]["dates"])
+    cfg = json.loads((folder / "config.json").read_text())
+    assert cfg["state_version"] == 5 and cfg["hyperparameters"]["scenario"] == rec["scenario"]
 
 
 @pytest.mark.parametrize("folder", FOLDERS, ids=[f"{p.parent.name}/{p.name}" for p in FOLDERS])
