@@ -33,6 +33,7 @@ def train(algo: str = "td3", steps: int = 76_800, seed: int = 1, out: str | None
     import torch
     from stable_baselines3 import SAC, TD3
     from stable_baselines3.common.callbacks import EvalCallback
+    from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.noise import NormalActionNoise
 
     import twin.env  # noqa: F401  (registers the ids)
@@ -41,8 +42,8 @@ def train(algo: str = "td3", steps: int = 76_800, seed: int = 1, out: str | None
     options = dict(env_options or {})
     env = gym.make("cotwin/Microgrid-v0", scenario=scenario, split="train", **options)
     days = len(env.unwrapped.core.scenario.validation_days)
-    eval_env = gym.make("cotwin/Microgrid-v0", scenario=scenario, split="validation", episode_days=days,
-                        **{**options, "soc_shaping": False})
+    eval_env = Monitor(gym.make("cotwin/Microgrid-v0", scenario=scenario, split="validation", episode_days=days,
+                                **{**options, "soc_shaping": False}))
     shape = env.action_space.shape
     if algo == "td3":
         model = TD3("MlpPolicy", env, seed=seed, device="cpu", verbose=0,
