@@ -97,23 +97,25 @@ def test_full_and_off_actions_reach_the_flow_limits(summer_envs, summer):
     assert_allclose(full[0], summer.params.hvac.flow_hi)
 
 
-def test_the_policy_adapter_sees_what_the_env_gives(summer):
+@pytest.mark.parametrize("options", [{}, {"task": "combo", "empc_factory": FakeEmpc}])
+def test_the_policy_adapter_sees_what_the_env_gives(summer, options):
     """Deployment (EnvPolicy under simulate) builds the same observation as the environment, slot by slot,
-    across midnight, and its setpoints drive the plant to the same state."""
-    env = MicrogridEnv(summer, split="test", episode_days=2, randomize_initial=False)
+    across midnight, and its setpoints drive the plant to the same state (Combo: with its eMPC's airflows)."""
+    env = MicrogridEnv(summer, split="test", episode_days=2, randomize_initial=False, **options)
     obs, _ = env.reset(options={"date": summer.test_days[0]})
     seen = []
 
     def policy(x):
         seen.append(x.copy())
-        return np.tanh(x[:, :2] * 0.7)  # any deterministic function of the observation
+        return np.tanh(x[..., :2] * 0.7)  # any deterministic function of the observation
 
-    ctrl = EnvPolicy(policy)
+    task = {k: v for k, v in options.items() if k != "empc_factory"}
+    ctrl = EnvPolicy(policy, task, empc_factory=options.get("empc_factory"))
     traj = simulate(summer, ctrl, dates=summer.test_days[:2])
     env_t = []
     for k in range(96):
         assert_allclose(seen[k], obs, rtol=0, atol=0, err_msg=f"slot {k}")
-        obs, _, _, _, info = env.step(np.tanh(obs[:, :2] * 0.7))
+        obs, _, _, _, info = env.step(np.tanh(obs[..., :2] * 0.7))
         env_t.append(info["zone_temperature_c"])
     assert_allclose(np.array(env_t), traj.zones("zone_temperature_c"), rtol=0, atol=1e-12)
 
