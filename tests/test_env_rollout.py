@@ -26,5 +26,6 @@ def test_shipped_ddpg_through_the_env_equals_cotwin_simulate(summer):
         env_col = np.array([r[key] for r in rows])
         sim_col = traj.zones(key) if np.ndim(rows[0][key]) == 1 else np.asarray(traj[key], float)
         assert_allclose(env_col, sim_col, rtol=1e-9, atol=1e-9, err_msg=key)
-    assert_allclose(sum(r["total_cost_rs"] for r in rows), kpis["total_cost_rs"], rtol=1e-9)
+    # the slots' total costs sum to the energy cost plus unserved energy (the KPI also credits stored energy)
+    assert_allclose(sum(r["total_cost_rs"] for r in rows), kpis["cost_rs"] + kpis["unserved_cost_rs"], rtol=1e-9)
     assert_allclose(sum(r["discomfort_kh"].sum() for r in rows), kpis["tdis_kh"], rtol=1e-9, atol=1e-9)

@@ -37,8 +37,8 @@ def test_a_module_callable_is_scored_like_an_env_rollout(summer):
     res = run_compare("kolkata-summer", "rule,mine=drl_fakes:tanh_policy", days=1)
     assert list(res["kpis"]) == ["rule", "mine"] and not res["missing"]
     total, tdis, temps = env_rollout(summer, tanh_policy, 1)
-    k = res["kpis"]["mine"]
-    assert_allclose([k["total_cost_rs"], k["tdis_kh"]], [total, tdis], rtol=1e-12)
+    k = res["kpis"]["mine"]  # the slots' total cost: energy plus unserved (the KPI also credits stored energy)
+    assert_allclose([k["cost_rs"] + k["unserved_cost_rs"], k["tdis_kh"]], [total, tdis], rtol=1e-12)
     assert_allclose(res["trajectories"]["mine"].zones("zone_temperature_c"), temps, rtol=0, atol=1e-12)
     assert k["total_cost_rs"] != res["kpis"]["rule"]["total_cost_rs"]
 
@@ -50,7 +50,8 @@ def test_a_callable_declares_its_task_options(summer):
     traj = simulate(summer, ctrl, days=1)
     total, tdis, _ = env_rollout(summer, central_policy, 1, layout="central")
     assert ctrl.task.cfg.layout == "central"
-    assert_allclose(compute_kpis(traj)["total_cost_rs"], total, rtol=1e-12)
+    k = compute_kpis(traj)
+    assert_allclose(k["cost_rs"] + k["unserved_cost_rs"], total, rtol=1e-12)
 
 
 def test_torchscript_file_acts_like_the_actor_it_was_traced_from(tmp_path, summer):
@@ -65,7 +66,7 @@ def test_torchscript_file_acts_like_the_actor_it_was_traced_from(tmp_path, summe
     own = compute_kpis(simulate(summer, LearnedSupervisor(actor=actor, task={}), days=1))
     total, _, _ = env_rollout(summer, actor_policy(actor), 1)
     assert_allclose(ts["total_cost_rs"], own["total_cost_rs"], rtol=1e-9)
-    assert_allclose(ts["total_cost_rs"], total, rtol=1e-9)
+    assert_allclose(ts["cost_rs"] + ts["unserved_cost_rs"], total, rtol=1e-9)
 
 
 def test_sb3_model_trained_on_the_env_is_scored_by_compare(tmp_path, summer, capsys):
@@ -86,7 +87,8 @@ def test_sb3_model_trained_on_the_env_is_scored_by_compare(tmp_path, summer, cap
     assert set(out["kpis"]) == {"rule", "sb3"}
     model = sb3.TD3.load(str(path), device="cpu")
     total, tdis, _ = env_rollout(summer, lambda o: model.predict(o, deterministic=True)[0], 1)
-    assert_allclose([out["kpis"]["sb3"]["total_cost_rs"], out["kpis"]["sb3"]["tdis_kh"]], [total, tdis], rtol=1e-9)
+    k = out["kpis"]["sb3"]
+    assert_allclose([k["cost_rs"] + k["unserved_cost_rs"], k["tdis_kh"]], [total, tdis], rtol=1e-9)
 
 
 def test_cli_simulate_takes_a_policy_and_rejects_a_bad_one(capsys):

@@ -652,6 +652,10 @@ def scenario_from_dict(data: dict, *, name: str = "custom", source: str = "", bu
     if t.days is UNSET:
         raise ScenarioError(f"scenario {name!r}: [days] is missing (train and test days)")
     train, test = _day_list(t.days.train, "days.train", name), _day_list(t.days.test, "days.test", name)
+    overlap = sorted(set(train) & set(test))
+    if overlap:
+        raise ScenarioError(f"scenario {name!r}: days.train and days.test must be disjoint, both hold "
+                            f"{[d.isoformat() for d in overlap[:5]]}")
     val_spec = t.days.validation
     if isinstance(val_spec, int):  # the last N days of the train range are held out for validation
         if not val_spec < len(train):
@@ -664,8 +668,8 @@ def scenario_from_dict(data: dict, *, name: str = "custom", source: str = "", bu
     for label, days in (("days.train", train), ("days.test", test)):
         if not days:
             raise ScenarioError(f"scenario {name!r}: {label} must hold at least one day, got none")
-    for (la, da), (lb, db) in ((("train", train), ("test", test)), (("train", train), ("validation", validation)),
-                               (("validation", validation), ("test", test))):
+    for (la, da), (lb, db) in ((("train", train), ("validation", validation)), (("validation", validation),
+                                                                                  ("test", test))):
         overlap = sorted(set(da) & set(db))
         if overlap:
             raise ScenarioError(f"scenario {name!r}: days.{la} and days.{lb} must be disjoint, both hold "
