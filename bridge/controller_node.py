@@ -57,13 +57,15 @@ class _Slot:
 
 def run_controller(*, site: str, building: str, controller: str = "rule", options: dict | None = None, seed: int = 0,
                    source: str = "measurement", scenario: str | Scenario | None = None, listen=(), connect=(),
-                   mode: str = "peer", estimate_wait_s: float = 2.0, config_timeout_s: float = 60.0) -> dict:
+                   mode: str | None = "peer", estimate_wait_s: float = 2.0, config_timeout_s: float = 60.0,
+                   zenoh_file: str | None = None, secure: str | None = None) -> dict:
     """Run the controller node until SIGINT/SIGTERM; returns its counters."""
     if source not in SOURCES:
         raise ValueError(f"source must be one of {SOURCES}, got {source!r}")
     ctrl = build_controller(controller, **(options or {}))  # unknown names fail here, before any session
     sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
-    node = NodeBase("controller", site, building, list(listen), list(connect), mode, announce_on_enter=False)
+    node = NodeBase("controller", site, building, list(listen), list(connect), mode, announce_on_enter=False,
+                    zenoh_file=zenoh_file, secure=secure)
     node.stop.install()
     with node:
         keys = node.keys
@@ -100,12 +102,16 @@ def run_controller(*, site: str, building: str, controller: str = "rule", option
                         log.info("controller: slot 0 again: a new run, resetting %s", controller)
                         ctrl.reset(sc, seed)
                         filler = ReadingFiller(sc.n_zones, sc.comfort.setpoint_c, sc.initial.soc)
+                        first = pending.get(0)  # the new run's forecast (and estimate) of slot 0 came first
                         pending.clear()
+                        if first is not None:
+                            pending[0] = first
                         last_acted = -1
                         stats["resets"] += 1
-                    if msg.slot > last_acted:
+                    if msg.slot > last_acted or msg.slot == 0:  # slot 0 may begin a new run: kept until then
                         slot = pending.setdefault(msg.slot, _Slot())
                         if isinstance(msg, Measurement):
+                            node.plant_done = bool(msg.final)
                             slot.m = msg
                             slot.t_m = item.t_wall
                         elif isinstance(msg, ForecastMsg):

@@ -68,15 +68,16 @@ def fetch_scenario(node: NodeBase, timeout_s: float) -> tuple[Scenario, ConfigMs
 
 
 def run_estimator(*, site: str, building: str, estimator: str = "kalman", scenario: str | Scenario | None = None,
-                  listen=(), connect=(), mode: str = "peer", config_timeout_s: float = 60.0,
-                  options: dict | None = None) -> dict:
+                  listen=(), connect=(), mode: str | None = "peer", config_timeout_s: float = 60.0,
+                  options: dict | None = None, zenoh_file: str | None = None, secure: str | None = None) -> dict:
     """Run the estimator node until SIGINT/SIGTERM; returns its counters."""
     from controllers.registry import estimator_names
 
     if estimator not in estimator_names():
         raise ValueError(f"unknown estimator {estimator!r}; known: {', '.join(estimator_names())}")
     sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
-    node = NodeBase("estimator", site, building, list(listen), list(connect), mode, announce_on_enter=False)
+    node = NodeBase("estimator", site, building, list(listen), list(connect), mode, announce_on_enter=False,
+                    zenoh_file=zenoh_file, secure=secure)
     node.stop.install()
     with node:
         keys = node.keys
@@ -108,6 +109,7 @@ def run_estimator(*, site: str, building: str, estimator: str = "kalman", scenar
                 continue
             if not isinstance(msg, Measurement):
                 continue
+            node.plant_done = bool(msg.final)
             if previous is not None and msg.slot <= previous.slot:
                 if msg.slot == 0 and previous.slot > 0:  # a new run (or a replay) from the start: start afresh
                     log.info("estimator: slot 0 again: a new run, resetting")

@@ -26,7 +26,7 @@ def _summary_public(s: dict) -> dict:
 def cmd_train(args) -> int:
     over = {"num_envs": args.num_envs, "task_layout": args.layout, "task_features": args.features,
             "task_reward": args.reward, "task_comfort_weight_rs_per_kh": args.comfort_weight,
-            "validation_days": args.validation_days}
+            "validation": False if args.no_validation else None}
     s = run_train(args.agent, args.scenario, args.episodes, args.seed, args.out, args.preset, args.algo,
                   progress=not args.json, test_days=args.test_days, **over)
     pub = _summary_public(s)
@@ -70,12 +70,13 @@ def cmd_compare(args) -> int:
     if args.front:
         return _front(args)
     res = run_compare(args.scenario, args.controllers, days=args.days, seed=args.seed, out=args.out,
-                      progress=not args.json and sys.stderr.isatty(), options=options)
+                      progress=not args.json and sys.stderr.isatty(), options=options, split=args.split)
     if args.json:
         print(json.dumps(public_result(res), default=str))
         return 0 if res["kpis"] else 1
     d = res["dates"]
-    print(format_paper_table(res["paper_table"], f"cotwin compare: scenario {args.scenario}, {len(d)} test day(s) "
+    print(format_paper_table(res["paper_table"], f"cotwin compare: scenario {args.scenario}, {len(d)} {args.split} "
+                                                 f"day(s) "
                                                  f"{d[0]} to {d[-1]}, seed {args.seed}\n\nThe paper's table"))
     if res["kpis"]:
         print()
@@ -135,7 +136,8 @@ def add_subcommands(sub, add_controller_args) -> None:
     s.add_argument("--features", choices=["paper", "rich"], help="state features")
     s.add_argument("--reward", choices=["paper", "env"], help="reward definition")
     s.add_argument("--comfort-weight", type=float, help="W in the env reward [Rs/(K h)]")
-    s.add_argument("--validation-days", type=int, help="training days held out for model selection")
+    s.add_argument("--no-validation", action="store_true",
+                   help="keep the last actor instead of the best on the scenario's validation days")
     s.add_argument("--test-days", type=int, help="test days to report at the end (default all, 0 none)")
     s.add_argument("--ship", action="store_true",
                    help="copy the selected checkpoint into controllers/checkpoints/<scenario>/<agent>/ with its KPIs")
@@ -145,7 +147,9 @@ def add_subcommands(sub, add_controller_args) -> None:
     s = sub.add_parser("compare", help="every controller on the same test days: the paper's table, KPIs, figures")
     s.add_argument("--scenario", default="kolkata-summer")
     s.add_argument("--controllers", default=default_compare(), help=f"comma-separated; {controller_help()}")
-    s.add_argument("--days", type=int, help="number of test days (default all)")
+    s.add_argument("--days", type=int, help="number of days of the split (default all)")
+    s.add_argument("--split", choices=["test", "validation"], default="test",
+                   help="test: the final figures; validation: the days design choices are made on")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--json", action="store_true", help="print one JSON object")
     s.add_argument("--out", help="folder for the tables (Markdown, CSV) and figures (PNG)")

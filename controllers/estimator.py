@@ -160,7 +160,7 @@ def default_process_noise_std(scenario) -> dict[str, float]:
 
     Returns ``{"temperature_c": [K], "disturbance_kw": [kW], "soc": [-], "outdoor_c": [K]}``.
     """
-    p, s = scenario.params, scenario.sensors
+    p, s = controller_model(scenario), scenario.sensors
     meter_soc = float(s.power_noise_kw) * p.slot_s / 3600.0 / p.battery.capacity_kwh
     return {"temperature_c": PROCESS_NOISE_STD["temperature_c"],
             "disturbance_kw": PROCESS_NOISE_STD["disturbance_kw"],
