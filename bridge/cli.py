@@ -62,14 +62,18 @@ def cmd_scenarios(args) -> int:
 
 
 def run_simulate(scenario: str, controller: str, days: int = 1, seed: int = 0, options: dict | None = None,
-                 out: str | None = None, progress: bool = False, forecast_error: str | None = None):
-    """Closed loop in one process; returns (trajectory, kpis)."""
+                 out: str | None = None, progress: bool = False, forecast_error: str | None = None,
+                 model: str | None = None):
+    """Closed loop in one process; returns (trajectory, kpis). ``model``: a model file (``cotwin calibrate``)
+    the model-based controllers are told instead of the plant's parameters."""
     from controllers.base import make_controller
     from twin.kpi import compute_kpis
     from twin.scenario import load_scenario
     from twin.sim import simulate
 
     sc = load_scenario(scenario)
+    if model is not None:
+        sc = sc.with_model(model)
     ctrl = make_controller(controller, **(options or {}))
     cb, close = _progress(f"simulate {controller}", progress)
     try:
@@ -86,7 +90,8 @@ def cmd_simulate(args) -> int:
 
     traj, kpis = run_simulate(args.scenario, args.controller, days=args.days, seed=args.seed,
                               options=_controller_options(args), out=args.out,
-                              progress=not args.json and sys.stderr.isatty(), forecast_error=args.forecast_error)
+                              progress=not args.json and sys.stderr.isatty(), forecast_error=args.forecast_error,
+                              model=args.model)
     if args.json:
         print(json.dumps({"scenario": args.scenario, "controller": args.controller, "days": args.days,
                           "seed": args.seed, "kpis": kpis, "trajectory": args.out}))
@@ -119,6 +124,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", help="write the slot-by-slot trajectory (.csv or .parquet)")
     s.add_argument("--forecast-error", choices=["none", "low", "medium", "high"],
                    help="override the scenario's forecast error model")
+    s.add_argument("--model", help="model file (cotwin calibrate) the model-based controllers and the estimator are "
+                                   "told instead of the plant's parameters")
     _add_controller_args(s)
     s.set_defaults(func=cmd_simulate)
 

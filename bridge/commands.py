@@ -48,7 +48,7 @@ def cmd_estimate(args) -> int:
     from .estimator_node import run_estimator
 
     out = run_estimator(site=args.site, building=args.building, estimator=args.estimator, scenario=args.scenario,
-                        config_timeout_s=args.config_timeout, **zenoh_options(args))
+                        config_timeout_s=args.config_timeout, model=args.model, **zenoh_options(args))
     _print(out, args.json, f"cotwin estimate: {out['estimates']} estimates published")
     return 0
 
@@ -59,7 +59,7 @@ def cmd_control(args) -> int:
     out = run_controller(site=args.site, building=args.building, controller=args.controller,
                          options=_controller_options(args), seed=args.seed, source=args.source,
                          scenario=args.scenario, estimate_wait_s=args.estimate_wait,
-                         config_timeout_s=args.config_timeout, **zenoh_options(args))
+                         config_timeout_s=args.config_timeout, model=args.model, **zenoh_options(args))
     _print(out, args.json, f"cotwin control: {out['commands']} commands published")
     return 0
 
@@ -84,7 +84,7 @@ def cmd_run(args) -> int:
                       router=args.router, codec=args.codec, clock=args.clock, speed=args.speed,
                       timeout_s=args.timeout, sensor_noise=not args.no_sensor_noise,
                       forecast_error=args.forecast_error, log_dir=args.log_dir, progress=not args.json,
-                      serve=args.serve)
+                      serve=args.serve, model=args.model)
     return _launch("run", run, opts, format_run, args.json, ok=lambda r: bool(r.get("complete")))
 
 
@@ -163,6 +163,8 @@ def add_subcommands(sub, add_controller_args) -> None:
     _scenario_arg(s, None)
     s.add_argument("--estimator", choices=estimator_names(), default="kalman", help=estimator_help())
     s.add_argument("--config-timeout", type=float, default=60.0)
+    s.add_argument("--model", help="model file (cotwin calibrate) to plan and estimate with instead of the plant's "
+                                   "parameters (a plant that publishes no building model)")
     s.add_argument("--json", action="store_true")
     add_zenoh_args(s)
     s.set_defaults(func=cmd_estimate)
@@ -175,6 +177,8 @@ def add_subcommands(sub, add_controller_args) -> None:
                    help="act on the estimator's estimate (default) or the raw measurement")
     s.add_argument("--estimate-wait", type=float, default=2.0, help="longest wait for a slot's estimate [s]")
     s.add_argument("--config-timeout", type=float, default=60.0)
+    s.add_argument("--model", help="model file (cotwin calibrate) to plan and estimate with instead of the plant's "
+                                   "parameters (a plant that publishes no building model)")
     s.add_argument("--json", action="store_true")
     add_controller_args(s)
     add_zenoh_args(s)
@@ -210,6 +214,8 @@ def add_subcommands(sub, add_controller_args) -> None:
     s.add_argument("--log-dir", help="keep the processes' logs here")
     s.add_argument("--router", action="store_true",
                    help="start a cotwin router and run every process as its client (--connect: where it connects)")
+    s.add_argument("--model", help="model file (cotwin calibrate) the estimator and the controller are given "
+                                   "instead of the plant's parameters (a plant that publishes no building model)")
     s.add_argument("--json", action="store_true")
     add_controller_args(s)
     add_zenoh_args(s, building=False)

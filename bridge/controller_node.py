@@ -58,7 +58,7 @@ class _Slot:
 def run_controller(*, site: str, building: str, controller: str = "rule", options: dict | None = None, seed: int = 0,
                    source: str = "measurement", scenario: str | Scenario | None = None, listen=(), connect=(),
                    mode: str | None = "peer", estimate_wait_s: float = 2.0, config_timeout_s: float = 60.0,
-                   zenoh_file: str | None = None, secure: str | None = None) -> dict:
+                   zenoh_file: str | None = None, secure: str | None = None, model: str | None = None) -> dict:
     """Run the controller node until SIGINT/SIGTERM; returns its counters."""
     if source not in SOURCES:
         raise ValueError(f"source must be one of {SOURCES}, got {source!r}")
@@ -77,6 +77,9 @@ def run_controller(*, site: str, building: str, controller: str = "rule", option
         if sc is None:
             sc, _ = fetch_scenario(node, config_timeout_s)
         node.n_zones = sc.n_zones
+        if model is not None:  # a plant that publishes no building model: plan/estimate with this file's
+            sc = sc.with_model(model)
+            log.info("%s uses the model %s", node.role, sc.model_source)
         ctrl.reset(sc, seed)
         horizon = int(getattr(ctrl, "horizon", None) or sc.params.slots_per_day)
         log.info("controller %s for %s/%s (source %s, horizon %d)", controller, site, building, source, horizon)

@@ -69,7 +69,8 @@ def fetch_scenario(node: NodeBase, timeout_s: float) -> tuple[Scenario, ConfigMs
 
 def run_estimator(*, site: str, building: str, estimator: str = "kalman", scenario: str | Scenario | None = None,
                   listen=(), connect=(), mode: str | None = "peer", config_timeout_s: float = 60.0,
-                  options: dict | None = None, zenoh_file: str | None = None, secure: str | None = None) -> dict:
+                  options: dict | None = None, zenoh_file: str | None = None, secure: str | None = None,
+                  model: str | None = None) -> dict:
     """Run the estimator node until SIGINT/SIGTERM; returns its counters."""
     from controllers.registry import estimator_names
 
@@ -87,6 +88,9 @@ def run_estimator(*, site: str, building: str, estimator: str = "kalman", scenar
         if sc is None:
             sc, _ = fetch_scenario(node, config_timeout_s)
         node.n_zones = sc.n_zones
+        if model is not None:  # a plant that publishes no building model: plan/estimate with this file's
+            sc = sc.with_model(model)
+            log.info("%s uses the model %s", node.role, sc.model_source)
         est = make_estimator(estimator, sc, **(options or {}))
         node.announce()  # ready: the twin may start
         log.info("estimator %s for %s/%s: %d zones", estimator, site, building, sc.n_zones)

@@ -90,6 +90,8 @@ class RunOptions:
     """Children log at INFO level into their log files."""
     keep_samples: bool = False
     """Keep the twins' per-slot latency samples in the result (benchmarks)."""
+    model: str | None = None
+    """A model file (``cotwin calibrate``) the estimator and the controller are given instead of the plant's."""
 
     def __post_init__(self) -> None:
         if self.estimator not in ESTIMATOR_CHOICES:
@@ -280,10 +282,12 @@ class Mesh:
 
 def start_helpers(mesh: Mesh, *, site: str, buildings: list[str], record: Path | None, serve: bool, estimator: str,
                   controller: str | None, seed: int, ctrl_argv: list[str], scenario: str | None, log_dir: Path,
-                  verbose: bool) -> list[Proc]:
+                  verbose: bool, model: str | None = None) -> list[Proc]:
     """Recorder, then an estimator (unless ``none``) and a controller per building (unless None)."""
     procs = []
     scen = ["--scenario", scenario] if scenario else []
+    if model is not None:
+        scen += ["--model", str(Path(model).resolve())]
     if record is not None:
         ls, cn = mesh.endpoints()
         argv = ["record", "--out", str(record)] + (["--serve"] if serve else [])
@@ -415,7 +419,8 @@ def run(opts: RunOptions) -> dict:
         watcher = _Watcher(session, opts.site, len(dates) * sc.params.slots_per_day * len(buildings), opts.progress)
         helpers = start_helpers(mesh, site=opts.site, buildings=buildings, record=record, serve=opts.serve,
                                 estimator=opts.estimator, controller=controller, seed=opts.seed,
-                                ctrl_argv=ctrl_argv, scenario=None, log_dir=log_dir, verbose=opts.verbose)
+                                ctrl_argv=ctrl_argv, scenario=None, log_dir=log_dir, verbose=opts.verbose,
+                                model=opts.model)
         procs.extend(helpers)
         twins: dict[str, Proc] = {}
         wait_for = ["controller"] + (["estimator"] if opts.estimator != "none" else []) + \

@@ -69,8 +69,11 @@ def cmd_compare(args) -> int:
         options.setdefault(name, {})["checkpoint"] = path
     if args.front:
         return _front(args)
+    if args.family:
+        return _family(args, options)
     res = run_compare(args.scenario, args.controllers, days=args.days, seed=args.seed, out=args.out,
-                      progress=not args.json and sys.stderr.isatty(), options=options, split=args.split)
+                      progress=not args.json and sys.stderr.isatty(), options=options, split=args.split,
+                      model=args.model)
     if args.json:
         print(json.dumps(public_result(res), default=str))
         return 0 if res["kpis"] else 1
@@ -89,6 +92,29 @@ def cmd_compare(args) -> int:
     if args.out:
         print(f"\ntables and figures: {args.out}")
     return 0 if res["kpis"] else 1
+
+
+def _family(args, options: dict) -> int:
+    """``cotwin compare --family N[@SEED]``: every controller on each building of the family, then the means."""
+    from controllers.evaluate import run_compare_family
+    from twin.family import parse_family
+
+    n, fseed = parse_family(args.family)
+    res = run_compare_family(args.scenario, n, fseed, controllers=args.controllers, days=args.days, seed=args.seed,
+                             out=args.out, progress=not args.json and sys.stderr.isatty(), options=options,
+                             split=args.split, model=args.model)
+    if args.json:
+        print(json.dumps({**res, "members": [public_result(m) for m in res["members"]]}, default=str))
+        return 0 if res["mean"] else 1
+    print(f"cotwin compare --family {n}@{fseed}: scenario {args.scenario}, {len(res['members'][0]['dates'])} "
+          f"{args.split} day(s) per building, seed {args.seed}")
+    print(f"{'building':<10}{'controller':<14}{'total cost [Rs]':>16}{'tdis [K h]':>12}")
+    for i, m in enumerate(res["members"]):
+        for c, k in m["kpis"].items():
+            print(f"{i:<10}{c:<14}{k['total_cost_rs']:>16,.1f}{k['tdis_kh']:>12.3f}")
+    for c, k in res["mean"].items():
+        print(f"{'mean':<10}{c:<14}{k['total_cost_rs']:>16,.1f}{k['tdis_kh']:>12.3f}")
+    return 0 if res["mean"] else 1
 
 
 def _front(args) -> int:
@@ -155,6 +181,10 @@ def add_subcommands(sub, add_controller_args) -> None:
     s.add_argument("--out", help="folder for the tables (Markdown, CSV) and figures (PNG)")
     s.add_argument("--checkpoint", action="append", metavar="NAME=FOLDER",
                    help="use this checkpoint folder for controller NAME (repeatable; default: the shipped ones)")
+    s.add_argument("--model", help="model file (cotwin calibrate) the model-based controllers are told instead of "
+                                   "the plant's parameters")
+    s.add_argument("--family", metavar="N[@SEED]",
+                   help="run on N buildings of the seeded building family around the scenario's plant, then the means")
     s.add_argument("--front", action="store_true",
                    help="cost-comfort fronts: sweep each tunable controller's comfort setting (and the MPC's "
                         "back-off); total cost against tdis, the oracle's front as the boundary (front.png)")

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from twin.scenario import Scenario
+
 from .registry import controller_entries
 
 __all__ = ["run_compare", "paper_table", "format_paper_table", "kpi_rows", "write_compare_outputs", "plot_compare",
@@ -83,9 +85,14 @@ def _write_csv(path: Path, rows: list[dict], cols: list[str]) -> None:
 
 def run_compare(scenario: str = "kolkata-summer", controllers: str | list[str] | None = None,
                 days: int | None = None, seed: int = 0, out: str | None = None, progress: bool = False,
-                options: dict | None = None, dates: list[dt.date] | None = None, split: str = "test") -> dict:
+                options: dict | None = None, dates: list[dt.date] | None = None, split: str = "test",
+                model: str | dict | None = None) -> dict:
     """Every controller on the same held-out days: the first ``days`` of the ``split`` (``test``, the final
     figures; ``validation``, the days design choices are made on), or ``dates``.
+
+    ``scenario`` is a name, a path or a :class:`twin.scenario.Scenario` (a member of a building family);
+    ``model`` a model file (``cotwin calibrate``) or a ``[model]`` table the model-based controllers are told
+    instead of the scenario's own.
 
     Controllers that are not registered (or have no checkpoint) are skipped and listed under ``missing``.
     Returns ``{"scenario", "dates", "kpis": {name: kpis}, "paper_table": rows, "cost_ratio_to_oracle",
@@ -97,7 +104,10 @@ def run_compare(scenario: str = "kolkata-summer", controllers: str | list[str] |
 
     from .registry import controller_label, make_controller
 
-    sc = load_scenario(scenario)
+    sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    if model is not None:
+        sc = sc.with_model(model)
+    scenario = sc.name
     controllers = default_compare() if controllers is None else controllers
     names = [c.strip() for c in (controllers.split(",") if isinstance(controllers, str) else controllers) if c.strip()]
     if not names:
@@ -148,9 +158,34 @@ def run_compare(scenario: str = "kolkata-summer", controllers: str | list[str] |
               "dates": [d.isoformat() for d in run], "seed": seed, "kpis": kpis,
               "paper_table": paper_table(kpis), "cost_ratio_to_oracle": ratio, "missing": missing,
               "timing": timing, "figures": [], "trajectories": trajs}
+    result["model"] = sc.model_source
     if out:
         result["figures"] = write_compare_outputs(result, Path(out), sc)
     return result
+
+
+def run_compare_family(scenario: str | Scenario = "kolkata-summer", n: int = 4, family_seed: int = 0,
+                       **kwargs) -> dict:
+    """:func:`run_compare` on each of ``n`` members of the building family of ``family_seed`` around the
+    scenario (:func:`twin.family.building_family`), on the same days. Returns ``{"scenario", "family_seed",
+    "members": [compare results without trajectories], "mean": {controller: {kpi: mean over members}}}``;
+    a controller missing on any member is left out of the mean."""
+    from twin.family import building_family
+    from twin.scenario import load_scenario
+
+    base = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    out = kwargs.pop("out", None)
+    members = []
+    for i, member in enumerate(building_family(base, n, family_seed)):
+        res = run_compare(member, out=str(Path(out) / f"member{i}") if out else None, **kwargs)
+        res.pop("trajectories", None)
+        res["factors"] = member.raw["family"]["factors"]
+        members.append(res)
+    names = [c for c in members[0]["kpis"] if all(c in m["kpis"] for m in members)]
+    mean = {c: {k: float(np.mean([m["kpis"][c][k] for m in members]))
+                for k in members[0]["kpis"][c] if isinstance(members[0]["kpis"][c][k], (int, float))}
+            for c in names}
+    return {"scenario": base.name, "family_seed": int(family_seed), "n": int(n), "members": members, "mean": mean}
 
 
 def kpi_rows(result: dict) -> tuple[list[dict], list[str]]:
