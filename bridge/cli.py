@@ -153,7 +153,7 @@ def _extend_parser(sub) -> None:
     """Subcommands that live in other modules register themselves here."""
     import importlib
 
-    for mod in ("bridge.commands", "bridge.learn_commands", "bridge.secure_commands"):
+    for mod in ("bridge.commands", "bridge.learn_commands", "bridge.secure_commands", "bridge.calibrate_commands"):
         try:
             m = importlib.import_module(mod)
         except ModuleNotFoundError as e:

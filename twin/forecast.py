@@ -39,7 +39,7 @@ from .zones import BuildingParams, solar_gains_kw, wall_irradiance_w_m2
 if TYPE_CHECKING:  # the world pulls in pvlib; a forecast's consumers need not
     from .world import World
 
-__all__ = ["Forecast", "Forecaster", "ERROR_LEVELS", "model_gains_kw"]
+__all__ = ["Forecast", "Forecaster", "ERROR_LEVELS", "model_gains_kw", "gain_parts_kw"]
 
 log = logging.getLogger(__name__)
 
@@ -170,8 +170,28 @@ def model_gains_kw(fc: Forecast, building: BuildingParams, loads: LoadParams) ->
             log.warning("forecast carries no facade irradiance or occupancy: the model uses the forecast's gains")
             _warned_no_weather[0] = True
         return np.asarray(fc.gains_kw, float)
-    solar = solar_gains_kw(wall_irradiance_w_m2(fc.facade_irradiance_w_m2, building), fc.ghi_w_m2, building)
-    internal, _, _ = zone_loads_kw(np.asarray(fc.occupancy, float)[:, None], building.floor_area_m2, loads)
+    solar, internal = gain_parts_kw(fc.facade_irradiance_w_m2, fc.ghi_w_m2, fc.occupancy, building, loads)
+    return solar + internal
+
+
+def gain_parts_kw(facade_irradiance_w_m2, ghi_w_m2, occupancy, building: BuildingParams, loads: LoadParams):
+    """Solar and internal heat gains per zone of a model's building from the weather and the schedule.
+
+    Parameters
+    ----------
+    facade_irradiance_w_m2 : array (N, 4)
+        Irradiance on vertical planes facing N, E, S, W. [W/m2]
+    ghi_w_m2 : array (N,)
+        Global horizontal irradiance (the roof's). [W/m2]
+    occupancy : array (N,)
+        The schedule's occupied share. [-]
+
+    Returns
+    -------
+    solar_kw, internal_kw : arrays (N, n), with the building's solar aperture and internal gains scales. [kW]
+    """
+    solar = solar_gains_kw(wall_irradiance_w_m2(facade_irradiance_w_m2, building), ghi_w_m2, building)
+    internal, _, _ = zone_loads_kw(np.asarray(occupancy, float)[:, None], building.floor_area_m2, loads)
     if building.internal_gains_scale is not None:
         internal = internal * np.asarray(building.internal_gains_scale, float)
-    return solar + internal
+    return solar, internal
