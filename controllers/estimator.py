@@ -42,6 +42,7 @@ through the zone model.
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 from collections.abc import Mapping, Sequence
@@ -168,6 +169,23 @@ def default_process_noise_std(scenario) -> dict[str, float]:
             "outdoor_c": float(s.outdoor_noise_c)}
 
 
+# ---- shadow mode ----
+
+#: slots over which the shadow residual's RMS is taken (a day of half-hour slots)
+SHADOW_WINDOW_SLOTS = 48
+
+
+def shadow_reference_c(scenario) -> float:
+    """The one-slot residual RMS of a model that fits: the calibration's own figure on its held-out days
+    (``[calibration] residual_reference_c`` of the model file the controllers are told), else what the
+    sensor noise alone gives (sqrt(2) times the zone sensor's noise, at least 0.05 C). [C]"""
+    cal = (getattr(scenario, "model_table", None) or {}).get("calibration") or {}
+    ref = cal.get("residual_reference_c")
+    if isinstance(ref, (int, float)) and ref > 0:
+        return float(ref)
+    return max(math.sqrt(2.0) * float(scenario.sensors.temperature_noise_c), 0.05)
+
+
 # ---- the estimator ----
 
 class ZoneEstimator:
@@ -233,6 +251,8 @@ class ZoneEstimator:
         self.kf.Q, self.kf.R, self.kf.H = self.Q.copy(), self.R.copy(), self.H.copy()
         self.diagnostics: dict = {}
         self._ready = False
+        self.shadow_reference_c = shadow_reference_c(scenario)
+        """The one-slot residual RMS that counts as a fit (drift score 1). [C]"""
 
     # ---- noise ----
     def _process_noise(self, spec) -> tuple[np.ndarray, float]:
@@ -301,6 +321,7 @@ class ZoneEstimator:
         self.kf.x = x[:, None].copy()
         self.kf.P = np.diag(var)
         self._first = True
+        self._shadow: collections.deque = collections.deque(maxlen=SHADOW_WINDOW_SLOTS)
         self._ready = True
         self._last_reading = np.full(n, np.nan)
         self._repeats = np.zeros(n, int)
@@ -339,9 +360,12 @@ class ZoneEstimator:
         fc = measurement.get("forecast")
         if fc is not None:  # the slot just past as forecast: the gains by this filter's own model
             m["gains_forecast_kw"] = model_gains_kw(fc, self.params.building, self.scenario.loads)[0]
+        shadow = None
         if not self._first:
             f, u = slot_model(self.params, m["flow_kg_s"], m["outdoor_temperature_c"], m["gains_forecast_kw"],
                               m["battery_kw"])
+            # shadow mode: the model alone (no disturbance) one slot ahead from the last estimate
+            shadow = f[:n, :n] @ self.kf.x[:n, 0] + u[:n]
             q = self.Q
             if self.outdoor_noise_c > 0:
                 g = np.zeros(2 * n + 1)
@@ -377,6 +401,7 @@ class ZoneEstimator:
         outside = present & (np.abs(normalised) > self.gate_sigma)
         rejected = [int(i) for i in np.nonzero((gated[:n] & ~reaccepted[:n]) | stuck | (stale & outside[:n]))[0]]
         self.diagnostics = {
+            **self._shadow_diagnostics(shadow, z[:n]),
             "soc_rejected": bool(gated[n] and not reaccepted[n]),
             "stuck_zones": [int(i) for i in np.nonzero(stuck)[0]],
             "stale_zones": [int(i) for i in np.nonzero(stale)[0]],
@@ -385,6 +410,20 @@ class ZoneEstimator:
         }
         return self.estimate(slot=m["slot"], rejected=rejected,
                              predicted_only=[int(i) for i in np.nonzero(~use[:n])[0]])
+
+    def _shadow_diagnostics(self, predicted, readings) -> dict:
+        """Shadow mode: each zone's reading minus the model's one-slot prediction from the last estimate
+        without the disturbance (what the model alone explains), their RMS over the last day, and the
+        drift score: that RMS over :attr:`shadow_reference_c` (about 1 while the model fits the building)."""
+        if predicted is None:
+            return {"shadow_residual_c": [None] * self.n, "shadow_rms_c": None, "drift_score": None}
+        res = np.where(np.isnan(readings), np.nan, readings - predicted)
+        self._shadow.append(res)
+        window = np.array(self._shadow)
+        ok = np.isfinite(window)
+        rms = float(np.sqrt(np.mean(window[ok] ** 2))) if ok.any() else None
+        return {"shadow_residual_c": [None if not np.isfinite(v) else float(v) for v in res],
+                "shadow_rms_c": rms, "drift_score": None if rms is None else rms / self.shadow_reference_c}
 
     def estimate(self, *, slot: int | None = None, rejected=(), predicted_only=()) -> dict:
         """The current estimate as a JSON-ready dict (the shape :meth:`update` returns)."""

@@ -566,7 +566,7 @@ class _MpcBase(Controller):
 
     def __init__(self, horizon: int | None = None, solver: str = "piqp", scp_max_iter: int = 1, scp_tol: float = 0.05,
                  comfort_weight_rs_per_kh: float = 50.0, comfort: str | None = None, observer_gain: float = 0.5,
-                 back_off_k: float = 0.0):
+                 back_off_k: float = 0.0, observer: str = "gain"):
         if horizon is not None and horizon < 2:
             raise ValueError(f"{self.name}: horizon must be >= 2 slots, got {horizon}")
         super().__init__(horizon)
@@ -582,6 +582,12 @@ class _MpcBase(Controller):
             raise ValueError(f"{self.name}: back_off_k must be in [0, 2) K, got {back_off_k!r}")
         self.back_off_k = float(back_off_k)
         """The band the MPC plans for, tightened by this at both edges (a margin for forecast error). [K]"""
+        if observer not in ("gain", "kalman"):
+            raise ValueError(f"{self.name}: observer must be 'gain' or 'kalman', got {observer!r}")
+        self.observer = observer
+        """Where the offset-free disturbance comes from when the observation carries none: ``gain`` (a
+        fixed-gain integrator on the one-slot prediction error) or ``kalman`` (the Kalman filter of
+        :mod:`controllers.estimator`, run on the observations, with its model: the one this MPC is told)."""
 
     def _model_of(self, scenario: Scenario) -> PlantParams:
         """The model this controller plans with: the one the scenario tells controllers."""
@@ -601,19 +607,41 @@ class _MpcBase(Controller):
         self._warned_humidity = False
         self.fallback_rule = RuleBasedController()
         self.fallback_rule.reset(scenario, seed)
+        self.kalman = None
+        self._kalman_fc: Forecast | None = None
+        if self.observer == "kalman":
+            from .estimator import ZoneEstimator
+
+            self.kalman = ZoneEstimator(scenario)
 
     def _build(self, scenario: Scenario) -> _Problem:  # pragma: no cover - abstract
         raise NotImplementedError
 
     # ---- the data of one solve ----
-    def _disturbance(self, obs: Observation) -> np.ndarray:
+    def _disturbance(self, obs: Observation, fc: Forecast | None = None) -> np.ndarray:
         if obs.disturbance_kw is not None:
             return np.asarray(obs.disturbance_kw, float)
+        if self.kalman is not None:
+            return self._kalman_disturbance(obs, fc)
         t = np.asarray(obs.zone_temperature_c, float)
         if self.t_pred is not None:
             # the one-slot error explained by a constant gain: e = Bq d  ->  d = Bq^-1 e
             innov = np.linalg.solve(self._b0_slot, t - self.t_pred)
             self.d_hat = np.clip(self.d_hat + self.observer_gain * innov, -3.0, 3.0)
+        return self.d_hat
+
+    def _kalman_disturbance(self, obs: Observation, fc: Forecast | None) -> np.ndarray:
+        """The Kalman filter's per-zone disturbance after this observation (the filter predicts over the slot
+        just past with its inputs: the airflows applied, the outdoor reading, the forecast of that slot)."""
+        if self._kalman_fc is None or obs.flow_kg_s is None:
+            self.kalman.reset(obs)
+        else:
+            self.kalman.update({"slot": obs.slot, "zone_temperature_c": list(obs.zone_temperature_c),
+                                "soc": obs.soc, "flow_kg_s": list(obs.flow_kg_s),
+                                "outdoor_temperature_c": obs.outdoor_temperature_c, "battery_kw": obs.battery_kw,
+                                "forecast": self._kalman_fc})
+        self._kalman_fc = fc
+        self.d_hat = np.asarray(self.kalman.kf.x[self.model.n_zones:2 * self.model.n_zones, 0], float)
         return self.d_hat
 
     def _gains(self, fc: Forecast) -> np.ndarray:
@@ -628,7 +656,8 @@ class _MpcBase(Controller):
         p = self.params
         return {
             "t0": np.asarray(obs.zone_temperature_c, float), "e0": obs.soc * p.battery.capacity_kwh,
-            "p0": obs.dg_power_kw, "d": self._disturbance(obs), "tout": fc.outdoor_c[:H], "gains": self._gains(fc)[:H],
+            "p0": obs.dg_power_kw, "d": self._disturbance(obs, fc), "tout": fc.outdoor_c[:H],
+            "gains": self._gains(fc)[:H],
             "pv": fc.pv_kw[:H], "non_hvac": fc.non_hvac_kw[:H], "price": fc.price_rs_per_kwh[:H],
             "sell": fc.sell_price_rs_per_kwh[:H], "grid": fc.grid_available[:H],
             # the band of slot k and of slot k+1 both hold at their shared boundary

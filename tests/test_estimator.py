@@ -2,6 +2,7 @@
 step, outliers, a stuck sensor), plus bad input."""
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -368,3 +369,15 @@ def test_defaults_follow_the_scenario_sensors_and_overrides(summer, noisy):
     full = ZoneEstimator(noisy, process_noise=np.eye(2 * n + 1) * 1e-3, measurement_noise=np.eye(n + 1) * 0.04)
     assert_allclose(full.Q, np.eye(2 * n + 1) * 1e-3)
     assert_allclose(full.R, np.eye(n + 1) * 0.04)
+
+
+def test_shadow_mode_drift_score_rises_when_the_model_no_longer_fits(noisy):
+    """Shadow mode: the model's one-slot residual per zone and the drift score stay near 1 for the plant's own
+    model and rise for a model told the wrong capacitances and envelope (same plant, same readings)."""
+    fits = run_loop(noisy)["estimator"].diagnostics
+    wrong = run_loop(noisy.with_overrides(model={"capacitance_scale": 0.5, "envelope_ua_scale": 2.0}))
+    off = wrong["estimator"].diagnostics
+    assert len(fits["shadow_residual_c"]) == noisy.n_zones
+    assert 0.5 < fits["drift_score"] < 1.6, fits["drift_score"]
+    assert off["drift_score"] > 1.5 * fits["drift_score"], (off["drift_score"], fits["drift_score"])
+    assert fits["shadow_rms_c"] == pytest.approx(fits["drift_score"] * math.sqrt(2) * NOISE_C)

@@ -130,3 +130,29 @@ def test_compare_runs_a_building_family(summer):
     assert costs[0] != costs[1]  # two different buildings
     assert res["mean"]["rule"]["total_cost_rs"] == pytest.approx(np.mean(costs))
     assert [m["scenario"] for m in res["members"]] == ["kolkata-summer@family0.0", "kolkata-summer@family0.1"]
+
+
+def test_offset_free_mpc_takes_the_kalman_filters_disturbance(summer):
+    """An MPC told that the internal gains are a fifth of the plant's, with the Kalman observer: its
+    disturbance estimate in the occupied afternoon carries the missing gains (the filter sees the zones
+    warm faster than its model says)."""
+    from twin.sim import Simulator
+
+    sc = summer.with_overrides(model={"internal_gains_scale": 0.2})
+    mpc = IntegratedMpc(observer="kalman")
+    mpc.reset(sc, 0)
+    sim = Simulator(sc, summer.test_days[:1])
+    world = World(sc)
+    d, missing = [], []
+    while not sim.done:
+        obs, fc = sim.observe(), sim.forecast(mpc.horizon)
+        sp = mpc.act(obs, fc)
+        if 26 <= obs.slot < 34:  # 13:00-17:00, occupied
+            d.append(mpc.d_hat.copy())
+            missing.append(0.8 * world.horizon(obs.date, obs.slot - 1, 1)["internal_gains_nominal_kw"][0])
+        sim.step(sp)
+    d, missing = np.mean(d, axis=0), np.mean(missing, axis=0)
+    assert np.all(d > 0.4 * missing), (d, missing)
+    assert np.all(d < 1.6 * missing), (d, missing)
+    with pytest.raises(ValueError, match="observer"):
+        IntegratedMpc(observer="magic")

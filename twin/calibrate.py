@@ -35,9 +35,10 @@ open-loop MPC must predict a day, not a slot, and the sensor noise would bias an
 IPOPT runs on a limited-memory (L-BFGS) Hessian first: the exact Hessian of the mapped RK4 model gives
 the same optimum in fewer iterations, but building it costs more than the whole solve (13 s against 5 s
 for 14 days of 7 zones). Where L-BFGS stalls (data that hardly see a zone make the problem badly
-conditioned: 265 iterations and a failed step), the exact Hessian takes over from where it stopped. Standard errors come from the Gauss-Newton Hessian of the objective at the optimum,
-reduced to the null space of the shooting constraints (the states eliminated: a Laplace approximation of
-the posterior), scaled by the residual variance. A multiplier whose posterior spread is not much below its prior's
+conditioned: 265 iterations and a failed step), the exact Hessian takes over from where it stopped.
+Standard errors come from the Gauss-Newton Hessian of the objective at the optimum, reduced to the null
+space of the shooting constraints (the states eliminated: a Laplace approximation of the posterior),
+scaled by the residual variance. A multiplier whose posterior spread is not much below its prior's
 (:data:`UNIDENTIFIED_RATIO`) is reported as not identified by the data.
 """
 
