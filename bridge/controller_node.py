@@ -89,7 +89,7 @@ def run_controller(*, site: str, building: str, controller: str = "rule", option
         pending: dict[int, _Slot] = {}
         last_acted = -1
         stats = {"commands": 0, "errors": 0, "from_measurement": 0, "from_estimate": 0, "short_forecasts": 0,
-                 "act_ms_max": 0.0, "resets": 0}
+                 "act_ms_max": 0.0, "resets": 0, "model": sc.model_source}
         node.extra_diagnostics = stats
         warned_short = False
         while not node.stop:

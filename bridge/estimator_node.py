@@ -97,7 +97,7 @@ def run_estimator(*, site: str, building: str, estimator: str = "kalman", scenar
         forecasts: dict[int, ForecastMsg] = {}
         previous: Measurement | None = None
         started = False
-        stats = {"estimates": 0, "gaps": 0, "out_of_order": 0, "update_ms_max": 0.0}
+        stats = {"estimates": 0, "gaps": 0, "out_of_order": 0, "update_ms_max": 0.0, "model": sc.model_source}
         node.extra_diagnostics = stats
         while not node.stop:
             item = node.inbox.get(0.5)
