@@ -105,6 +105,8 @@ CONTROLLERS: dict[str, Entry] = {e.name: e for e in (
           ("checkpoint",), trainable="ddpg:pure"),
     Entry("td3", "controllers.drl:Td3Controller", "pure TD3: battery and zone airflows", ("checkpoint",),
           trainable="td3:pure"),
+    Entry("excite", "controllers.excite:ExcitationController",
+          "rule controller with a random airflow while unoccupied (an identification experiment)", in_compare=False),
 )}
 
 ESTIMATORS: dict[str, Entry] = {e.name: e for e in (

@@ -124,3 +124,21 @@ def test_bad_calibration_input_is_named(args, needle, capsys):
 def test_calibrate_a_trajectory_needs_a_prior(measured):
     with pytest.raises(ValueError, match="--prior"):
         run_calibrate(measured[2])
+
+
+def test_excitation_varies_the_airflow_only_while_unoccupied_and_within_comfort(summer):
+    from controllers.excite import ExcitationController
+
+    traj = simulate(summer, ExcitationController(), dates=summer.test_days[:1])
+    rule = simulate(summer, RuleBasedController(), dates=summer.test_days[:1])
+    occ = np.asarray(traj["occupied"], bool)
+    flow, flow_rule = traj.zones("flow_kg_s"), rule.zones("flow_kg_s")
+    hi = summer.params.hvac.flow_hi
+    levels = np.unique(np.round(flow[~occ] / hi, 3))
+    assert {0.0, 0.5, 1.0} <= set(levels)  # three levels while nobody is in
+    assert np.mean(flow[~occ] > 0) > 0.3 and np.mean(flow_rule[~occ] > 0) < 0.3
+    t = traj.zones("zone_temperature_c")
+    lo, up = traj["comfort_lower_c"][:, None], traj["comfort_upper_c"][:, None]
+    assert np.all((t[~occ] > lo[~occ] - 0.1) & (t[~occ] < up[~occ] + 0.1))
+    with pytest.raises(ValueError, match="margin_k"):
+        ExcitationController(margin_k=-1)
