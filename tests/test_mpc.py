@@ -324,8 +324,10 @@ def test_one_slot_prediction_matches_the_plant_where_constraints_bind(exact_outa
 def test_predicted_fuel_over_an_outage_day_equals_the_plants(exact_outage):
     """Closed loop over an outage day with perfect forecasts: the fuel the MPC's model predicts for each slot
     it acts in, summed over the day, equals what the plant burns within 1 % (v0.1's relaxed diesel model
-    predicted 37 % too little at the minimum load)."""
-    sc = exact_outage
+    predicted 37 % too little at the minimum load). The battery is shrunk to 6 kWh and 3 kW, so that it
+    cannot carry the outage alone (the ECBC building's loads are small enough that the default battery,
+    charged ahead of a forecast outage, would: the set never ran)."""
+    sc = exact_outage.with_overrides(battery={"capacity_kwh": 6.0, "max_charge_kw": 3.0, "max_discharge_kw": 3.0})
     world = World(sc)
     # the test day islanded longest while the office is occupied: the battery alone cannot carry it
     day = [max((o.date for o in sc.outages if o.date in sc.test_days),
