@@ -120,3 +120,18 @@ def test_building_parameter_validation(params):
 def test_default_building_time_constants_are_hours(params):
     tau = params.building.time_constant_h
     assert np.all(tau > 5) and np.all(tau < 48)
+
+
+def test_envelope_conductances_hand_computed():
+    """Two zones (30 m3 and 60 m3, 3 m high: 10 and 20 m2 of floor), one 12 m2 exterior wall on zone a, a
+    6 m2 interior wall. By hand, zone a: opaque wall 12 x 0.7 x 0.4 = 3.36 W/K, window 12 x 0.3 x 3.0 =
+    10.8, roof 10 x 0.33 = 3.3, infiltration 0.5/3600 x 1.2 x 30 kg/s x 1.006 kJ/(kg K) = 5.03 W/K:
+    22.49 W/K; zone b: roof 6.6 + infiltration 10.06 = 16.66 W/K; ground 10 x 0.25 = 2.5 and 5.0 W/K;
+    the interior wall 6 x 1.5 = 9 W/K between them."""
+    b = BuildingParams(zone_names=("a", "b"), zone_volume_m3=(30.0, 60.0), exterior_walls=((0, 12.0, 180.0),),
+                       interior_walls=((0, 1, 6.0),), u_exterior_w_m2k=0.4, window_to_wall_ratio=0.3,
+                       u_window_w_m2k=3.0, roof_u_w_m2k=0.33, infiltration_ach=0.5, air_density_kg_m3=1.2,
+                       air_cp_kj_kg_k=1.006, u_interior_w_m2k=1.5, floor_u_w_m2k=0.25)
+    assert_allclose(b.ua_exterior_kw_k * 1000.0, [22.49, 16.66], atol=0.01)
+    assert_allclose(b.ua_ground_kw_k * 1000.0, [2.5, 5.0], rtol=1e-12)
+    assert_allclose(b.conductance_kw_k * 1000.0, [[22.49 + 2.5 + 9.0, -9.0], [-9.0, 16.66 + 5.0 + 9.0]], atol=0.01)
