@@ -171,3 +171,8 @@ def test_world_gives_the_occupants_moisture_and_the_ventilation_by_hand(summer):
     assert_allclose(sunday.ventilation_kg_s[noon], 0.05 * 0.55 * area.sum() * 1.2e-3, rtol=1e-12)
     # the realised day's latent gains carry the day's random occupancy factors, the forecast does not
     assert not np.allclose(monday.latent_gains_kw[noon], monday.latent_gains_nominal_kw[noon])
+
+
+def test_occupants_latent_heat_as_water_by_hand():
+    """2.5 kW of latent heat is 1 g/s of water at h_fg = 2500 kJ/kg; 0.3 kW is 0.12 g/s."""
+    assert_allclose(m.moisture_gain_kg_s(np.array([2.5, 0.3]), m.MoistureParams()), [1e-3, 1.2e-4], rtol=1e-12)

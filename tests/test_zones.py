@@ -135,3 +135,16 @@ def test_envelope_conductances_hand_computed():
     assert_allclose(b.ua_exterior_kw_k * 1000.0, [22.49, 16.66], atol=0.01)
     assert_allclose(b.ua_ground_kw_k * 1000.0, [2.5, 5.0], rtol=1e-12)
     assert_allclose(b.conductance_kw_k * 1000.0, [[22.49 + 2.5 + 9.0, -9.0], [-9.0, 16.66 + 5.0 + 9.0]], atol=0.01)
+
+
+def test_solar_gains_hand_computed():
+    """One zone (10 m2 of floor), one 10 m2 wall at 30 % glazing, SHGC 0.25, 500 W/m2 on the wall and 800 on
+    the roof. By hand: windows 3 x 0.25 x 500 = 375 W; opaque wall 7 x 0.6 x 0.4 / 10 x 500 = 84 W (the
+    sol-air share alpha U / h_o); roof 10 x 0.7 x 0.33 / 10 x 800 = 184.8 W; 643.8 W in all."""
+    from twin.zones import solar_gains_kw
+
+    b = BuildingParams(zone_names=("a",), zone_volume_m3=(30.0,), exterior_walls=((0, 10.0, 180.0),),
+                       interior_walls=(), u_exterior_w_m2k=0.4, window_to_wall_ratio=0.3, window_shgc=0.25,
+                       wall_solar_absorptance=0.6, roof_u_w_m2k=0.33, roof_solar_absorptance=0.7,
+                       h_outside_w_m2k=10.0)
+    assert_allclose(solar_gains_kw(np.array([[500.0]]), np.array([800.0]), b), [[0.6438]], rtol=1e-12)
