@@ -407,11 +407,11 @@ def plot_front(result: dict, path: Path) -> Path:
                    edgecolor="black", zorder=5, label=label)
     ax.set_xscale("symlog", linthresh=0.1)
     ax.set_xlabel("discomfort tdis [K h] (symmetric log scale)")
-    ax.set_ylabel("total cost [Rs] (energy + unserved energy at VOLL)")
+    ax.set_ylabel("total cost [Rs] (energy + unserved at VOLL - stored-energy credit)")
     ax.set_title(f"Cost-comfort fronts, {result['scenario']}, {len(result['dates'])} test day(s) from "
                  f"{result['dates'][0]} (diamonds: default settings)", fontsize=9)
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=7, loc="upper right")
+    ax.legend(fontsize=7, loc="center right")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
