@@ -142,3 +142,15 @@ def test_excitation_varies_the_airflow_only_while_unoccupied_and_within_comfort(
     assert np.all((t[~occ] > lo[~occ] - 0.1) & (t[~occ] < up[~occ] + 0.1))
     with pytest.raises(ValueError, match="margin_k"):
         ExcitationController(margin_k=-1)
+
+
+def test_hvac_fit_recovers_cop_and_fan_from_the_meter(summer, measured):
+    """With the coil's latent load known (a trajectory carries it), the meter gives COP and fan coefficient
+    back from a prior told COP 3.5 (the recorded-humidity case is in docs/calibration.md: it misses)."""
+    from twin.calibrate import fit_hvac
+
+    sc, data, _ = measured
+    cop, kf, info = fit_hvac(data, controller_model(sc).hvac)
+    assert cop == pytest.approx(summer.params.hvac.chiller_cop, rel=0.02)
+    assert kf == pytest.approx(summer.params.hvac.fan_coefficient_kw_s2_kg2, rel=0.03)
+    assert info["slots"] > 50
