@@ -7,10 +7,11 @@ call those directly) and prints a table for people or one JSON object with ``--j
 from __future__ import annotations
 
 import json
+import signal
 import sys
 
 from .cli import _controller_options, controller_help
-from .session import add_zenoh_args, zenoh_options
+from .session import add_zenoh_args, loopback_endpoint, zenoh_options
 
 __all__ = ["add_subcommands"]
 
@@ -64,18 +65,44 @@ def cmd_control(args) -> int:
     return 0
 
 
+def _say(text: str) -> None:
+    """A line for the person at the terminal (stderr: stdout is the result)."""
+    print(text, file=sys.stderr, flush=True)
+
+
+def _live_stream(args):
+    """The live stream the ``--serve`` options ask for (ports resolved: a taken port is an error here)."""
+    from .recorder import LiveStream
+
+    if not args.serve:
+        return None
+    return LiveStream(args.grpc_bind, args.grpc_port, not args.no_web, args.web_port)
+
+
 def cmd_record(args) -> int:
+    from .launcher import LOCAL_ENDPOINT
     from .recorder import run_recorder
 
-    out = run_recorder(path=args.out, site=args.site, serve=args.serve, grpc_port=args.grpc_port,
-                       grpc_bind=args.grpc_bind,
-                       **zenoh_options(args))
+    live = _live_stream(args)
+    zo = zenoh_options(args)
+    if not zo["listen"] and not zo["connect"] and zo["mode"] == "peer":
+        # no endpoints: join a `cotwin run` on this machine (its launcher listens there), now or when it starts
+        zo["connect"], zo["listen"] = [LOCAL_ENDPOINT], [loopback_endpoint()]
+        _say(f"cotwin record: joining the run on {LOCAL_ENDPOINT} (where `cotwin run` listens), now or when one "
+             "starts; --connect ENDPOINT joins another")
+
+    def ready(recorder) -> None:
+        if live is not None:
+            _say(live.describe())
+        _say(f"cotwin record: recording site {args.site} into {recorder.path}; Ctrl-C to stop")
+
+    out = run_recorder(path=args.out, site=args.site, live=live, on_ready=ready, **zo)
     _print(out, args.json, f"cotwin record: {out['messages']} messages into {out['path']}")
     return 0
 
 
 def cmd_run(args) -> int:
-    from .launcher import RunOptions, format_run, run
+    from .launcher import LOCAL_ENDPOINT, RunOptions, format_run, run
 
     opts = RunOptions(scenario=args.scenario, controller=args.controller, options=_controller_options(args),
                       days=args.days, seed=args.seed, record=args.record, no_record=args.no_record,
@@ -83,13 +110,33 @@ def cmd_run(args) -> int:
                       connect=args.connect, mode=args.mode, codec=args.codec, clock=args.clock, speed=args.speed,
                       timeout_s=args.timeout, sensor_noise=not args.no_sensor_noise,
                       forecast_error=args.forecast_error, log_dir=args.log_dir, progress=not args.json,
-                      serve=args.serve)
-    return _launch("run", run, opts, format_run, args.json, ok=lambda r: bool(r.get("complete")))
+                      serve=args.serve, grpc_port=args.grpc_port, grpc_bind=args.grpc_bind, web=not args.no_web,
+                      web_port=args.web_port,
+                      serve_linger_s=args.serve_linger,
+                      local_endpoint=None if args.local_endpoint == "none" else args.local_endpoint or LOCAL_ENDPOINT,
+                      notify=_say)
+    return _launch("run", run, opts, format_run, args.json,
+                   ok=lambda r: bool(r.get("complete")) and not r.get("failed_processes"))
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
 
 
 def _launch(name: str, job, opts, fmt, as_json: bool, ok=lambda r: True) -> int:
-    """Run a multi-process job: a process that could not start, or Ctrl-C, is a one-line message (the
-    processes are stopped either way); the result prints as a table or JSON."""
+    """Run a multi-process job: a process that could not start, or Ctrl-C (or SIGTERM), is a one-line
+    message (the processes are stopped either way); the result prints as a table or JSON, as soon as
+    the job hands it over (a live stream may stay up after that)."""
+    shown: list[dict] = []
+
+    def show(result: dict) -> None:
+        if not shown:
+            shown.append(result)
+            print(json.dumps(result, default=str) if as_json else fmt(result), flush=True)
+
+    if hasattr(opts, "on_result"):
+        opts.on_result = show
+    signal.signal(signal.SIGTERM, _interrupt)
     try:
         result = job(opts)
     except RuntimeError as e:  # a process that could not start: its log tail says why
@@ -98,18 +145,21 @@ def _launch(name: str, job, opts, fmt, as_json: bool, ok=lambda r: True) -> int:
     except KeyboardInterrupt:
         print(f"cotwin {name}: interrupted; the processes were stopped", file=sys.stderr)
         return 130
-    print(json.dumps(result, default=str) if as_json else fmt(result))
+    show(result)
     return 0 if ok(result) else 1
 
 
 def cmd_inspect(args) -> int:
-    from .inspect import format_inspection, inspect_recording
+    from .inspect_rrd import format_inspection, inspect_recording
 
     out = inspect_recording(args.file)
     if args.json:
         print(json.dumps(out, default=str))
     else:
         print(format_inspection(out))
+    if out["status"] != "complete":  # empty, truncated or incomplete: say so, and fail
+        print(f"cotwin inspect: {args.file}: {out['status']}: {'; '.join(out['problems'])}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -130,6 +180,24 @@ def _scenario_arg(s, required_default: str | None = "kolkata-summer") -> None:
         s.add_argument("--scenario", default=required_default, help="shipped scenario name or path to a .toml")
     else:
         s.add_argument("--scenario", help="scenario of the plant model (default: ask the twin's config)")
+
+
+def add_serve_args(s, linger: bool = False) -> None:
+    """The live-view options (defined once: record and run)."""
+    g = s.add_argument_group("live view")
+    g.add_argument("--serve", action="store_true",
+                   help="also stream the recording to Rerun viewers while it is written; prints what to open "
+                        "(`rerun rerun+http://...` or the web viewer's address)")
+    g.add_argument("--grpc-port", type=int,
+                   help="port of the live stream (default 9876 if free, else any free port; 0: any free port; "
+                        "a port given here must be free)")
+    g.add_argument("--grpc-bind", default="127.0.0.1",
+                   help="address the live stream binds to (0.0.0.0 for viewers on other machines)")
+    g.add_argument("--web-port", type=int, help="port of the web viewer (default 9090 if free, else any free port)")
+    g.add_argument("--no-web", action="store_true", help="do not host the web viewer")
+    if linger:
+        g.add_argument("--serve-linger", type=float, metavar="SECONDS",
+                       help="after the run, keep the live stream up this long (default: until Ctrl-C)")
 
 
 def add_subcommands(sub, add_controller_args) -> None:
@@ -179,13 +247,12 @@ def add_subcommands(sub, add_controller_args) -> None:
     add_zenoh_args(s)
     s.set_defaults(func=cmd_control)
 
-    s = sub.add_parser("record", help="record cotwin/** into a Rerun .rrd (headless)")
+    s = sub.add_parser("record", help="record cotwin/** into a Rerun .rrd; --serve also streams it to viewers",
+                       description="Record every message of a site into a Rerun recording. Without --listen or "
+                       "--connect it joins a `cotwin run` on this machine (on tcp/127.0.0.1:7447).")
     s.add_argument("--out", help="path of the .rrd (default recordings/cotwin-<time>.rrd)")
-    s.add_argument("--serve", action="store_true", help="also serve a live Rerun viewer stream (gRPC)")
-    s.add_argument("--grpc-port", type=int, default=9876, help="port of the live viewer stream with --serve")
-    s.add_argument("--grpc-bind", default="127.0.0.1",
-                   help="address the live viewer stream binds to (0.0.0.0 for viewers on other machines)")
     s.add_argument("--json", action="store_true")
+    add_serve_args(s)
     add_zenoh_args(s, building=False)
     s.set_defaults(func=cmd_record)
 
@@ -197,7 +264,6 @@ def add_subcommands(sub, add_controller_args) -> None:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--record", help="path of the .rrd (default recordings/run-<scenario>-<controller>-<time>.rrd)")
     s.add_argument("--no-record", action="store_true", help="run without a recorder")
-    s.add_argument("--serve", action="store_true", help="the recorder also serves a live viewer stream")
     s.add_argument("--estimator", choices=ESTIMATOR_CHOICES, default="kalman",
                    help=f"{estimator_help()}; none: the controller acts on the raw measurement")
     s.add_argument("--buildings", type=int, default=1, help="number of buildings (twins) under the site")
@@ -208,11 +274,18 @@ def add_subcommands(sub, add_controller_args) -> None:
     s.add_argument("--forecast-error", choices=["none", "low", "medium", "high"])
     s.add_argument("--log-dir", help="keep the processes' logs here")
     s.add_argument("--json", action="store_true")
+    s.add_argument("--local-endpoint", metavar="ENDPOINT",
+                   help="also listen here if it is free, so that processes started without endpoints on this "
+                        "machine (e.g. `cotwin record`) join the run (default tcp/127.0.0.1:7447; 'none': do not)")
+    add_serve_args(s, linger=True)
     add_controller_args(s)
     add_zenoh_args(s, building=False)
     s.set_defaults(func=cmd_run)
 
-    s = sub.add_parser("inspect", help="what a .rrd recording holds, and the KPIs of its measurements")
+    s = sub.add_parser("inspect", help="what a .rrd recording holds, and the KPIs of its measurements",
+                       description="Name the run (scenario, controller, estimator, dates), list the entities with "
+                       "their row counts and the messages per key, check the layout's panels, recompute the KPIs. "
+                       "Exits 1 for an empty, truncated or incomplete recording, 2 for an unreadable one.")
     s.add_argument("file")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_inspect)

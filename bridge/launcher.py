@@ -8,6 +8,15 @@ so each pair of processes has one direct link; multicast scouting is off and no 
 ``--listen E`` adds E to the launcher's own session so that processes elsewhere can join through it
 (gossip then introduces them to the other peers; they need listen endpoints of their own).
 ``--mode client`` runs every process as a client of the router(s) given by ``--connect``.
+The launcher's session also listens on :data:`LOCAL_ENDPOINT` (``tcp/127.0.0.1:7447``) when that port is
+free (``local_endpoint``; the command line's default), so that a ``cotwin record`` started on the same
+machine without endpoints joins the run.
+
+Live view (``serve``): the recorder also streams the recording over gRPC, and hosts Rerun's web viewer;
+the launcher picks the ports (Rerun's defaults 9876 and 9090 when free, any free ones otherwise, or the
+ones asked for, which must be free), says where to point a viewer through ``notify``, and after the run
+keeps the stream up for ``serve_linger_s`` seconds (None: until Ctrl-C) so that a viewer opened late
+still gets the whole run.
 
 Stop order: the twins end by themselves after the closing measurement; then the controllers and
 estimators get SIGTERM (they undeclare their tokens and publish final diagnostics), then the recorder
@@ -18,12 +27,14 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import shutil
 import signal
 import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,7 +45,7 @@ from .messages import Diagnostics, MessageError, decode
 from .session import DEFAULT_SITE, loopback_endpoint, zenoh_config
 
 __all__ = ["DEFAULT_CONTROLLER", "FALLBACK_CONTROLLER", "RunOptions", "run", "format_run", "resolve_controller",
-           "Proc", "stop_processes"]
+           "Proc", "stop_processes", "LOCAL_ENDPOINT", "local_listen"]
 
 log = logging.getLogger("cotwin.run")
 
@@ -44,6 +55,8 @@ DEFAULT_CONTROLLER = "mpc"
 FALLBACK_CONTROLLER = "rule"
 #: the registry's estimators, or none (the controller acts on the raw measurement)
 ESTIMATOR_CHOICES = (*estimator_names(), "none")
+#: where a run on this machine can be joined by processes started without endpoints (Zenoh's usual port)
+LOCAL_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
 @dataclass
@@ -72,6 +85,22 @@ class RunOptions:
     log_dir: str | None = None
     progress: bool = False
     serve: bool = False
+    """The recorder also streams to live viewers (needs a recorder)."""
+    grpc_port: int | None = None
+    """Port of the live stream: None: 9876 if free, else any free one; 0: any free one."""
+    grpc_bind: str = "127.0.0.1"
+    """Address the live stream binds to (0.0.0.0 for viewers on other machines)."""
+    web: bool = True
+    """With ``serve``, also host Rerun's web viewer."""
+    web_port: int | None = None
+    serve_linger_s: float | None = 0.0
+    """With ``serve``: keep the stream up this long after the run (None: until Ctrl-C). [s]"""
+    local_endpoint: str | None = None
+    """Also listen here if it is free (the command line passes :data:`LOCAL_ENDPOINT`)."""
+    notify: Callable[[str], None] | None = None
+    """Messages for the person at the terminal (where to point a viewer); default: the log."""
+    on_result: Callable[[dict], None] | None = None
+    """Called with the result as soon as the run is over (before the live stream lingers)."""
     start_timeout_s: float = 90.0
     verbose: bool = True
     """Children log at INFO level into their log files."""
@@ -87,6 +116,28 @@ class RunOptions:
             raise ValueError(f"days must be >= 1, got {self.days}")
         if self.mode == "client" and not self.connect:
             raise ValueError("--mode client needs --connect with the router's endpoint")
+        if self.serve and self.no_record:
+            raise ValueError("--serve streams what the recorder records: it cannot go with --no-record")
+        if self.serve_linger_s is not None and not (self.serve_linger_s >= 0 and math.isfinite(self.serve_linger_s)):
+            raise ValueError(f"serve_linger_s must be >= 0 or None (until Ctrl-C), got {self.serve_linger_s!r}")
+
+
+def local_listen(endpoint: str | None) -> list[str]:
+    """``[endpoint]`` if its TCP port is free on this machine, else ``[]`` (a log line says why)."""
+    if not endpoint:
+        return []
+    from .recorder import _port_free
+
+    try:
+        host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+        free = _port_free(host, int(port))
+    except (ValueError, IndexError, OSError) as e:
+        raise ValueError(f"local endpoint must look like tcp/127.0.0.1:7447, got {endpoint!r} ({e})") from None
+    if not free:
+        log.info("run: %s is taken (another run, or a Zenoh router): processes started without endpoints will not "
+                 "join this run", endpoint)
+        return []
+    return [endpoint]
 
 
 def resolve_controller(name: str, options: dict, params=None) -> tuple[str, int | None, str | None]:
@@ -245,15 +296,16 @@ class Mesh:
         return [mine], earlier
 
 
-def start_helpers(mesh: Mesh, *, site: str, buildings: list[str], record: Path | None, serve: bool, estimator: str,
+def start_helpers(mesh: Mesh, *, site: str, buildings: list[str], record: Path | None, serve, estimator: str,
                   controller: str | None, seed: int, ctrl_argv: list[str], scenario: str | None, log_dir: Path,
                   verbose: bool) -> list[Proc]:
-    """Recorder, then an estimator (unless ``none``) and a controller per building (unless None)."""
+    """Recorder (serving the live stream ``serve``, a :class:`bridge.recorder.LiveStream`, if given), then
+    an estimator (unless ``none``) and a controller per building (unless None)."""
     procs = []
     scen = ["--scenario", scenario] if scenario else []
     if record is not None:
         ls, cn = mesh.endpoints()
-        argv = ["record", "--out", str(record)] + (["--serve"] if serve else [])
+        argv = ["record", "--out", str(record)] + (serve.argv() if serve else [])
         zargs = _zenoh_argv(ls, cn, mesh.mode, site, None, mesh.codec)
         procs.append(Proc("recorder", None, argv + zargs, log_dir, verbose))
     for b in buildings:
@@ -288,11 +340,12 @@ def watch_startup(helpers: list[Proc], mains: list[Proc], started, reported: set
             raise RuntimeError(f"{p.name} exited with {rc} before the run started:\n{p.log_tail()}")
 
 
-def stop_helpers(helpers: list[Proc]) -> dict[str, int | None]:
-    """Controllers and estimators first, then (after their last diagnostics are out) the recorder."""
+def stop_helpers(helpers: list[Proc], recorder: bool = True) -> dict[str, int | None]:
+    """Controllers and estimators first, then (after their last diagnostics are out) the recorder, unless
+    ``recorder`` is False (it goes on serving the live stream)."""
     rcs = stop_processes([p for p in helpers if p.role != "recorder"])
     recorders = [p for p in helpers if p.role == "recorder"]
-    if recorders:
+    if recorders and recorder:
         time.sleep(0.3)
         rcs.update(stop_processes(recorders, timeout=60))
     return rcs
@@ -327,13 +380,25 @@ def run(opts: RunOptions) -> dict:
                     "buildings": {}, "complete": False}
     if note:
         result["note"] = note
+    notify = opts.notify or (lambda text: log.warning("%s", text))
+    live = None
+    if opts.serve:
+        from .recorder import LiveStream
+
+        live = LiveStream(opts.grpc_bind, opts.grpc_port, opts.web, opts.web_port)  # a taken port fails here
+        result["live"] = live.urls
     mesh = Mesh(opts.mode, opts.connect, opts.codec)
     my_listen, my_connect = mesh.endpoints()
-    session = zenoh.open(zenoh_config(my_listen + list(opts.listen), my_connect, opts.mode))
+    local = local_listen(opts.local_endpoint) if opts.mode == "peer" else []
+    session = zenoh.open(zenoh_config(my_listen + list(opts.listen) + local, my_connect, opts.mode))
+    if local:
+        result["local_endpoint"] = local[0]
     watcher = _Watcher(session, opts.site, len(dates) * sc.params.slots_per_day * len(buildings), opts.progress)
     procs: list[Proc] = []
     try:
-        helpers = start_helpers(mesh, site=opts.site, buildings=buildings, record=record, serve=opts.serve,
+        if live is not None:
+            notify(live.describe())
+        helpers = start_helpers(mesh, site=opts.site, buildings=buildings, record=record, serve=live,
                                 estimator=opts.estimator, controller=controller, seed=opts.seed,
                                 ctrl_argv=ctrl_argv, scenario=None, log_dir=log_dir, verbose=opts.verbose)
         procs.extend(helpers)
@@ -362,7 +427,8 @@ def run(opts: RunOptions) -> dict:
             watch_startup(helpers, list(twins.values()), lambda: bool(watcher.done_slots), reported)
             time.sleep(0.05)
         twin_rc = {b: p.wait(5) for b, p in twins.items()}
-        rcs = stop_helpers(helpers)
+        linger = live is not None and opts.serve_linger_s != 0
+        rcs = stop_helpers(helpers, recorder=not linger)
         rcs.update({f"twin-{b}": rc for b, rc in twin_rc.items()})
         result["exit_codes"] = rcs
         complete = True
@@ -394,6 +460,15 @@ def run(opts: RunOptions) -> dict:
         if failed or not complete:
             result["logs"] = str(log_dir)
             keep_logs = True
+        if linger:
+            _linger(opts, live, result, notify)
+            recorders = [p for p in helpers if p.role == "recorder"]
+            rcs.update(stop_processes(recorders, timeout=60))
+            failed = {k: rc for k, rc in rcs.items() if rc not in (0, None)}
+            if failed:
+                result["failed_processes"] = failed
+                result["logs"] = str(log_dir)
+                keep_logs = True
         return result
     except BaseException:
         keep_logs = True
@@ -407,6 +482,22 @@ def run(opts: RunOptions) -> dict:
         session.close()
         if not keep_logs:
             shutil.rmtree(log_dir, ignore_errors=True)
+
+
+def _linger(opts: RunOptions, live, result: dict, notify) -> None:
+    """The run is over: hand the result over, keep the live stream up (Ctrl-C or the linger time ends it)."""
+    if opts.on_result is not None:
+        opts.on_result(result)
+    until = "until Ctrl-C" if opts.serve_linger_s is None else f"for {opts.serve_linger_s:g} s"
+    notify(f"the run is over; the live stream stays up {until}: {live.urls['native']}")
+    try:
+        if opts.serve_linger_s is None:
+            while True:
+                time.sleep(3600)
+        else:
+            time.sleep(opts.serve_linger_s)
+    except KeyboardInterrupt:
+        log.info("run: interrupted while the live stream lingered: stopping")
 
 
 def format_run(result: dict) -> str:
@@ -436,6 +527,8 @@ def format_run(result: dict) -> str:
         lines.append(f"start-up {t['startup_s']:.1f} s, loop {t['loop_s']:.1f} s, total {t['total_s']:.1f} s")
     if result.get("recording"):
         lines.append(f"recording: {result['recording']}")
+    if result.get("live"):
+        lines.append(f"live view: {result['live']['native']}")
     if result.get("logs"):
         lines.append(f"logs: {result['logs']}")
     if not result.get("complete"):

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import zenoh
 
-from .inspect import read_recording
+from .inspect_rrd import read_recording
 from .keys import Keys, parse_key
 from .launcher import Mesh, _controller_argv, resolve_controller, start_helpers, stop_helpers, stop_processes
 from .messages import CommandMsg, MessageError, decode

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from bridge.inspect import inspect_recording, read_recording
+from bridge.inspect_rrd import inspect_recording, read_recording
 from bridge.keys import Keys
 from bridge.launcher import RunOptions, run
 from bridge.messages import CommandMsg, Measurement, decode, encode, header_for

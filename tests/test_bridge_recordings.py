@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bridge.inspect import inspect_recording, read_recording
+from bridge.inspect_rrd import inspect_recording, read_recording
 from bridge.messages import decode
 from bridge.replay import ReplayOptions, replay
 
