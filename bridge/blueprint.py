@@ -81,7 +81,7 @@ class ROLE:
 POWER_SERIES: tuple[tuple[str, str, RGB], ...] = (
     ("grid", "grid [kW]  + import, - export", (214, 69, 65)),
     ("pv", "PV available [kW]", (225, 160, 0)),
-    ("battery", "battery [kW]  + charge", (46, 160, 67)),
+    ("battery", "battery [kW]  + charge", (30, 170, 190)),
     ("generator", "generator [kW]", (160, 110, 70)),
     ("hvac", "HVAC [kW]", (52, 120, 200)),
     ("other", "other load [kW]", (148, 103, 189)),
@@ -104,6 +104,7 @@ class E:
     SOC = "measurement/soc_pct"
     PRICE = "measurement/price_rs_per_kwh"             # buy, sell: steps
     POWER = "measurement/power_kw"                     # /<series> of POWER_SERIES: steps, slot means
+    POWER_TRUTH = "truth/power_kw"                     # /<series>: the true slot means
     ESTIMATE = "estimate/zone_temperature_c"           # /<zone>: with its +-2 sigma band
     DISTURBANCE = "estimate/disturbance_kw"            # /<zone>: with its +-2 sigma band
     SOC_ESTIMATE = "estimate/soc_pct"
@@ -231,10 +232,12 @@ def _events_view(name: str, entities: list[str]) -> rrb.TextLogView | None:
                               enc.TextLogColumn("EntityPath", visible=False)]))
 
 
-def _states_view(name: str, entities: list[str]) -> rrb.StateTimelineView | None:
+def _states_view(name: str, entities: list[str], origin: str = "/") -> rrb.StateTimelineView | None:
+    """State lanes; an entry starting with ``-`` excludes."""
     if not entities:
         return None
-    return rrb.StateTimelineView(name=name, origin="/", contents=[f"+ {e}" for e in entities], time_view=_WHOLE_RUN)
+    return rrb.StateTimelineView(name=name, origin=origin, time_view=_WHOLE_RUN,
+                                 contents=[e if e.startswith("- ") else f"+ {e}" for e in entities])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -243,14 +246,19 @@ def _overview(b: Logged):
     for z in b.zones:
         zones.append(_ts(b, f"{z} [C]", [E.COMFORT, f"{E.ESTIMATE}/{z}", f"{E.TRUTH}/{z}", f"{E.READING}/{z}"]))
     zones.append(_ts(b, "outdoor [C]", [E.OUTDOOR_TRUTH, E.OUTDOOR]))
-    power = [_ts(b, label, [f"{E.POWER}/{key}"] + ([E.BATTERY_CMD] if key == "battery" else []) +
-                 ([E.DG_CMD] if key == "generator" else []))
+    power = [_ts(b, label, [f"{E.POWER}/{key}", f"{E.POWER_TRUTH}/{key}"] +
+                 ([E.BATTERY_CMD] if key == "battery" else []) + ([E.DG_CMD] if key == "generator" else []))
              for key, label, _ in POWER_SERIES]
     power.append(_ts(b, "battery SOC [%]", [E.SOC_TRUTH, E.SOC_ESTIMATE, E.SOC]))
     power.append(_ts(b, "price [Rs/kWh]", [E.PRICE]))
-    states = [b.abs(E.STATUS) + "/**"] if b.any_under(E.STATUS, STATE) else []
+    control = ([f"{b.abs(E.STATUS)}/**", f"- {b.abs(E.STATUS)}/zone/**"]
+               if any(k == STATE and p.startswith(E.STATUS + "/") and not p.startswith(f"{E.STATUS}/zone/")
+                      for p, k in b.kinds.items()) else [])
+    zone_lanes = [b.abs(f"{E.STATUS}/zone") + "/**"] if b.any_under(f"{E.STATUS}/zone", STATE) else []
     events = [b.abs(E.EVENTS) + "/**"] if b.any_under(E.EVENTS, TEXT) else []
-    bottom = _stack([_states_view("status", states), _events_view("events", events)], [1.0, 1.4], horizontal=True)
+    bottom = _stack([_states_view("in charge, solver, processes", control, origin=b.abs(E.STATUS)),
+                     _states_view("zones in their band", zone_lanes, origin=b.abs(f"{E.STATUS}/zone")),
+                     _events_view("events", events)], [1.0, 1.0, 1.8], horizontal=True)
     return _stack([_grid(zones, 4, "zone temperatures"), _grid(power, 4, "power and energy"), bottom],
                   [4.0, 3.0, 2.4], name="overview")
 

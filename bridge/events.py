@@ -37,11 +37,12 @@ __all__ = ["Event", "State", "BuildingEvents", "COMFORT_MARGIN_K", "LANES", "thi
 #: a reading this far outside the comfort band starts a comfort event (noise at the edge does not) [K]
 COMFORT_MARGIN_K = 0.5
 
-IN_BAND, TOO_WARM, TOO_COLD = "in band", "too warm", "too cold"
+IN_BAND, TOO_WARM, TOO_COLD, NO_READING = "in band", "too warm", "too cold", "no reading yet"
 #: the values of each state lane, with their colours (green: as it should be)
 LANES = {
     "mode": (("controller", (46, 160, 67)), ("fallback", (214, 69, 65))),
-    "zone": ((IN_BAND, (46, 160, 67)), (TOO_WARM, (214, 69, 65)), (TOO_COLD, (52, 120, 200))),
+    "zone": ((IN_BAND, (46, 160, 67)), (TOO_WARM, (214, 69, 65)), (TOO_COLD, (52, 120, 200)),
+             (NO_READING, (140, 140, 140))),
     "solver": (("ok", (46, 160, 67)), ("failed", (214, 69, 65))),
     "alive": (("alive", (46, 160, 67)), ("gone", (214, 69, 65))),
 }
@@ -124,20 +125,24 @@ class BuildingEvents:
     def _comfort(self, m) -> list[Event | State]:
         lo, hi = m.comfort_lower_c, m.comfort_upper_c
         readings = list(m.zone_temperature_c)
+        if self.zone_state and len(self.zone_state) != len(readings):
+            self.zone_state = []  # another number of zones (before the building's config was known)
         first = not self.zone_state
         if first:
-            self.zone_state = [IN_BAND] * len(readings)
+            self.zone_state = [NO_READING] * len(readings)
         out: list[Event | State] = []
         warm, cold, back = [], [], []
         for i, t in enumerate(readings):
             if t is None or not math.isfinite(t):
+                if first:
+                    out.append(State(f"zone/{self._zone(i)}", NO_READING))
                 continue  # a missing reading changes nothing
             old = self.zone_state[i]
             if t > hi + COMFORT_MARGIN_K:
                 new = TOO_WARM
             elif t < lo - COMFORT_MARGIN_K:
                 new = TOO_COLD
-            elif lo <= t <= hi:
+            elif lo <= t <= hi or old == NO_READING:
                 new = IN_BAND
             else:
                 new = old  # within the margin: no change either way
@@ -148,7 +153,7 @@ class BuildingEvents:
                     warm.append(f"{self._zone(i)} {_fmt(t)}")
                 elif new == TOO_COLD:
                     cold.append(f"{self._zone(i)} {_fmt(t)}")
-                elif not first:
+                elif not first and old != NO_READING:
                     back.append(self._zone(i))
         band = f"band {_fmt(lo)}-{_fmt(hi)} C"
         if warm:
@@ -158,7 +163,7 @@ class BuildingEvents:
         if back:
             out.append(Event("comfort", "INFO", f"{self.building}: back in band: {', '.join(back)} ({band})"))
         if warm or cold or back or first:
-            n_out = sum(s != IN_BAND for s in self.zone_state)
+            n_out = sum(s in (TOO_WARM, TOO_COLD) for s in self.zone_state)
             out.append(State("zones", "all in band" if n_out == 0 else f"{n_out} out of band"))
         return out
 
@@ -221,8 +226,8 @@ class BuildingEvents:
             new = sorted(now - self.stuck)
             if new:
                 names = ", ".join(self._zone(i) for i in new)
-                out.append(Event("sensor", "WARN", f"{self.building}: the estimator finds the sensor of {names} stuck: "
-                                 "it predicts that zone without its reading"))
+                out.append(Event("sensor", "WARN", f"{self.building}: sensor of {names} stuck (the estimator "
+                                 "predicts without it)"))
             freed = sorted(self.stuck - now)
             if freed:
                 out.append(Event("sensor", "INFO", f"{self.building}: the sensor of "

@@ -70,6 +70,8 @@ class Recorded:
     blueprints: int = 0
     layout: list = field(default_factory=list)
     """the views of the blueprint a viewer opens (:class:`ViewInfo`)"""
+    time_panel: dict = field(default_factory=dict)
+    """that blueprint's time panel: timeline, playback_speed, play_state"""
     time_range: tuple[dt.datetime, dt.datetime] | None = None
     """first and last ``sim_time`` (the site's wall clock)"""
     truncated: str | None = None
@@ -79,9 +81,8 @@ class Recorded:
     def messages(self, key: str, n_zones: int | None = None) -> list:
         """The decoded messages of one key that validate (sorted by slot, duplicates of a slot kept in order)."""
         info = parse_key(key)
-        if n_zones is None and info is not None:  # the building's config says how many zones it has
-            cfg = self.config(f"cotwin/{info.site}/{info.building}")
-            n_zones = len(cfg.zone_names) if cfg is not None else None
+        if n_zones is None and info is not None and info.kind != "diagnostics":
+            n_zones = self.zone_count(f"cotwin/{info.site}/{info.building}")
         cached = self._decoded.get((key, n_zones))
         if cached is not None:
             return list(cached)
@@ -95,6 +96,21 @@ class Recorded:
         out.sort(key=lambda m: m.slot)
         self._decoded[(key, n_zones)] = out
         return list(out)
+
+    def zone_count(self, prefix: str) -> int | None:
+        """How many zones a building has: its config says, or else most of its measurements do."""
+        cfg = self.config(prefix)
+        if cfg is not None:
+            return len(cfg.zone_names)
+        if (prefix, "zones") not in self._decoded:
+            counts = collections.Counter()
+            for _slot, _t, text in self.raw.get(f"{prefix}/measurement", []):
+                try:
+                    counts[len(decode(text, kind="measurement").zone_temperature_c)] += 1
+                except MessageError:
+                    continue
+            self._decoded[(prefix, "zones")] = counts.most_common(1)[0][0] if counts else None
+        return self._decoded[(prefix, "zones")]
 
     def config(self, prefix: str) -> ConfigMsg | None:
         text = self.configs.get(prefix)
@@ -122,6 +138,10 @@ _KIND_OF_COLUMN = {"Scalars:scalars": SCALARS, "Measurements:values": SCALARS, "
                    "BarChart:values": BARS, "TextDocument:text": "document", "Tensor:data": "tensor"}
 
 
+#: what Rerun's reader says of a file that ends inside a message (a recorder that did not close)
+_CUT_SHORT = ("exceeds file size", "unexpected end of file", "UnexpectedEof", "failed to fill whole buffer")
+
+
 def _timestamp(v) -> dt.datetime | None:
     if v is None:
         return None
@@ -145,6 +165,8 @@ def _open(path: Path):
         problem = str(e)
     if path.stat().st_size == 0 or "too small" in problem:
         raise ValueError(f"{str(path)!r} is not a readable Rerun recording: the file is empty") from None
+    if not any(s in problem for s in _CUT_SHORT):  # not a recording at all, or a damaged one: no salvage
+        raise ValueError(f"{str(path)!r} is not a readable Rerun recording: {problem}") from None
     import subprocess
     import sys
     import tempfile
@@ -162,7 +184,8 @@ def _open(path: Path):
         warnings.simplefilter("ignore")
         try:
             reader = rc.RrdReader(tmp)
-            reader.recordings()
+            if not reader.recordings():
+                raise ValueError("no recording before the cut")
         except Exception:  # noqa: BLE001
             raise ValueError(f"{str(path)!r} is not a readable Rerun recording: {problem}") from None
     log.warning("inspect: %s is truncated (%s); reading what precedes the cut", path, problem)
@@ -179,7 +202,7 @@ def read_recording(path: str | Path) -> Recorded:
     out = Recorded(path=path, truncated=problem)
     out.recordings = [{"application_id": s.application_id, "recording_id": s.recording_id} for s in stores]
     out.blueprints = len(reader.blueprints())
-    out.layout = _read_layout(reader)
+    out.layout, out.time_panel = _read_layout(reader)
     if not stores:
         return out
     t_lo, t_hi = None, None
@@ -240,8 +263,9 @@ class ViewInfo:
     query: tuple[str, ...]
 
 
-def _read_layout(reader) -> list[ViewInfo]:
-    """The views of the blueprint a viewer opens (the one sent last), reachable from its root container."""
+def _read_layout(reader) -> tuple[list[ViewInfo], dict]:
+    """The views of the blueprint a viewer opens (the one sent last), reachable from its root container,
+    and its time panel's settings (``timeline``, ``playback_speed``, ``play_state``, ``state``)."""
     latest, best = None, None
     for store in reader.blueprints():
         rows: dict[str, dict] = collections.defaultdict(dict)
@@ -260,7 +284,8 @@ def _read_layout(reader) -> list[ViewInfo]:
         if newest is not None and (best is None or newest > best):
             latest, best = rows, newest
     if latest is None:
-        return []
+        return [], {}
+    settings = {k: _first(v) for k, v in latest.get("time_panel", {}).items()}
     root = latest.get("viewport", {}).get("root_container")
     todo = []
     if root:
@@ -281,7 +306,7 @@ def _read_layout(reader) -> list[ViewInfo]:
             query = latest.get(f"{node}/ViewContents", {}).get("query") or ["$origin/**"]
             views.append(ViewInfo(_first(fields.get("class_identifier")), _first(fields.get("display_name")),
                                   _first(fields.get("space_origin")) or "/", tuple(query)))
-    return views
+    return views, settings
 
 
 def _first(v):

@@ -396,12 +396,13 @@ def run(opts: RunOptions) -> dict:
     watcher = _Watcher(session, opts.site, len(dates) * sc.params.slots_per_day * len(buildings), opts.progress)
     procs: list[Proc] = []
     try:
-        if live is not None:
-            notify(live.describe())
         helpers = start_helpers(mesh, site=opts.site, buildings=buildings, record=record, serve=live,
                                 estimator=opts.estimator, controller=controller, seed=opts.seed,
                                 ctrl_argv=ctrl_argv, scenario=None, log_dir=log_dir, verbose=opts.verbose)
         procs.extend(helpers)
+        if live is not None:  # say where to look once the stream is there
+            _wait_for_stream(live, [p for p in helpers if p.role == "recorder"])
+            notify(live.describe())
         twins: dict[str, Proc] = {}
         wait_for = ["controller"] + (["estimator"] if opts.estimator != "none" else []) + \
             (["recorder"] if record is not None else [])
@@ -482,6 +483,21 @@ def run(opts: RunOptions) -> dict:
         session.close()
         if not keep_logs:
             shutil.rmtree(log_dir, ignore_errors=True)
+
+
+def _wait_for_stream(live, recorders: list[Proc], timeout_s: float = 30.0) -> None:
+    """Until the recorder's live stream accepts connections; its death or silence is an error."""
+    from .recorder import _wait_listening
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for p in recorders:
+            if p.poll() is not None:
+                raise RuntimeError(f"{p.name} exited with {p.poll()} before its live stream was up:\n{p.log_tail()}")
+        if _wait_listening(live.grpc_bind, live.grpc_port, timeout_s=0.5):
+            return
+    raise RuntimeError(f"the live stream did not come up on {live.grpc_bind}:{live.grpc_port} within "
+                       f"{timeout_s:.0f} s")
 
 
 def _linger(opts: RunOptions, live, result: dict, notify) -> None:

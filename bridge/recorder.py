@@ -168,6 +168,14 @@ def _r(v, nd: int = 2) -> float:
     return round(v, nd) if math.isfinite(v) else math.nan
 
 
+def power_series(val) -> dict[str, float | None]:
+    """The plotted power flows (:data:`bridge.blueprint.POWER_SERIES`) from a getter of meter names."""
+    imp, exp = val("grid_import_kw"), val("grid_export_kw")
+    return {"grid": None if imp is None or exp is None else imp - exp, "pv": val("pv_available_kw"),
+            "battery": val("battery_kw"), "generator": val("dg_kw"), "hvac": val("hvac_kw"),
+            "other": val("non_hvac_kw")}
+
+
 def _timestamp(iso: str) -> dt.datetime:
     """The site's wall clock as a timestamp (an offset, if any, is dropped: the axis reads local time)."""
     return dt.datetime.fromisoformat(iso).replace(tzinfo=dt.UTC)
@@ -175,6 +183,10 @@ def _timestamp(iso: str) -> dt.datetime:
 
 class _Building:
     """Per building: what is logged, the events, the running totals, the latest forecast band."""
+
+    def finished_truth_slot(self, t) -> bool:
+        """Whether this truth closes the run (it follows the last slot): its steps need an end point."""
+        return self.last_slot_index is not None and t.slot == self.last_slot_index + 1
 
     def __init__(self, prefix: str):
         self.logged = Logged(prefix)
@@ -187,6 +199,7 @@ class _Building:
         self.band: tuple[list[float], list[float]] | None = None  # the latest forecast's comfort band
         self.finished = False
         self.slots_seen = 0  # measurements so far
+        self.last_slot_index: int | None = None  # the run's last slot (from the config), to close the steps
         self.pending: list = []  # events and states from before the first message
 
 
@@ -239,13 +252,14 @@ class Recorder:
         return names
 
     def _send_blueprint(self, force: bool = False) -> None:
-        """Send the layout of what has been logged if it changed: not before every building has shown a
-        first complete slot, then at most every :data:`BLUEPRINT_MIN_INTERVAL_S` (a blueprint is as large as
-        a few slots of data), and at the end."""
-        shown = [b.logged for p, b in self.buildings.items() if not p.endswith(f"/{SITE_BUILDING}")]
+        """Send the layout of what has been logged if it changed: not before every building has shown its
+        first two complete slots, then at most every :data:`BLUEPRINT_MIN_INTERVAL_S` (a blueprint is as large
+        as a few slots of data), and at the end."""
+        shown = sorted((b.logged for p, b in self.buildings.items() if not p.endswith(f"/{SITE_BUILDING}")),
+                       key=lambda lg: lg.prefix)
         if not shown:
             return
-        ready = all(b.slots_seen >= 2 for p, b in self.buildings.items() if not p.endswith(f"/{SITE_BUILDING}"))
+        ready = all(b.slots_seen >= 3 for p, b in self.buildings.items() if not p.endswith(f"/{SITE_BUILDING}"))
         now = time.monotonic()
         if not force and (not ready or now - self._blueprint_sent_at < BLUEPRINT_MIN_INTERVAL_S):
             self._blueprint_due = True
@@ -363,11 +377,24 @@ class Recorder:
                          static=True)
             dates = list(cfg.dates)
             self.rec.send_recording_name(f"{cfg.scenario} {dates[0] if dates else ''}".strip())
+            b = self._building(prefix)
+            if dates:
+                b.last_slot_index = len(dates) * (86_400 // max(cfg.slot_s, 1)) - 1
 
-    def message(self, key: str, payload: bytes, msg) -> None:
+    def message(self, key: str, payload: bytes, msg) -> bool:
+        """Record a decoded message; False (logged and counted as rejected) if recording it failed: a
+        payload never stops the recorder."""
         with self.lock:
-            self._message(key, payload, msg)
-            self._send_blueprint()
+            try:
+                self._message(key, payload, msg)
+                self._send_blueprint()
+                return True
+            except Exception as e:  # noqa: BLE001 - a message that validates but cannot be drawn
+                log.warning("record: could not record a message on %s: %s: %s", key, type(e).__name__, e)
+                self.rejected[key] = self.rejected.get(key, 0) + 1
+                self.rec.log(f"{key}/rejected", rr.TextLog(f"could not record it: {type(e).__name__}: {e}",
+                                                            level="WARN"))
+                return False
 
     def flush(self) -> None:
         with self.lock:
@@ -425,18 +452,23 @@ class Recorder:
             b.finished = True
             self.rec.flush()
 
-    def _power(self, b: _Building, ls) -> None:
+    def _power(self, b: _Building, ls, truth: bool = False) -> None:
+        """The slot means of the power flows, measured (``last_slot`` of a measurement) or true (``last_slot``
+        of the truth, a dict), drawn as steps from the slot's start."""
         def val(name):
-            return getattr(ls, name)
+            v = ls.get(name) if isinstance(ls, dict) else getattr(ls, name, None)
+            return v if isinstance(v, (int, float)) and not isinstance(v, bool) else None
 
-        grid = None if val("grid_import_kw") is None or val("grid_export_kw") is None else \
-            val("grid_import_kw") - val("grid_export_kw")
-        values = {"grid": grid, "pv": val("pv_available_kw"), "battery": val("battery_kw"),
-                  "generator": val("dg_kw"), "hvac": val("hvac_kw"), "other": val("non_hvac_kw")}
+        values = power_series(val)
+        root = E.POWER_TRUTH if truth else E.POWER
         for key, label, colour in bp.POWER_SERIES:
             if values[key] is not None:
-                self._lines(b, f"{E.POWER}/{key}", values[key], [label.split(" [")[0]], [colour], "kW", step=True,
-                            width=2.0)
+                name = label.split(" [")[0]
+                if truth:
+                    self._lines(b, f"{root}/{key}", values[key], [f"{name} truth"], [ROLE.TRUTH], "kW", step=True,
+                                width=1.0)
+                else:
+                    self._lines(b, f"{root}/{key}", values[key], [name], [colour], "kW", step=True, width=2.0)
 
     def _totals(self, b: _Building, m, ls) -> None:
         """Running totals for the site overview: billed cost, grid import, discomfort from the readings."""
@@ -446,6 +478,8 @@ class Recorder:
         if ls is not None and ls.grid_import_kw is not None:
             b.grid_import_kwh += ls.grid_import_kw * slot_h
         t = np.array([np.nan if v is None else v for v in m.zone_temperature_c], float)
+        if b.held is not None and b.held.shape != t.shape:
+            b.held = None  # another number of zones than before (the building's config was not in yet)
         start = b.held
         held = t.copy() if b.held is None else np.where(np.isnan(t), b.held, t)
         b.held = held
@@ -456,7 +490,7 @@ class Recorder:
             b.discomfort_kh += float(np.nansum(d))
         worst = band_violation_k(held, m.comfort_lower_c, m.comfort_upper_c)
         self._at(b, m)
-        colour = bp.building_colour(list(self.buildings).index(b.logged.prefix))
+        colour = bp.building_colour(sorted(self.buildings).index(b.logged.prefix))
         for key, value, unit in (("cost_rs", b.cost_rs, "Rs"), ("discomfort_kh", b.discomfort_kh, "K h"),
                                  ("grid_import_kwh", b.grid_import_kwh, "kWh"),
                                  ("worst_zone_k", float(np.nanmax(worst)) if np.isfinite(worst).any() else None, "K")):
@@ -484,6 +518,13 @@ class Recorder:
             self._lines(b, f"{E.TRUTH}/{z}", v, ["truth"], [ROLE.TRUTH], "C")
         self._lines(b, E.SOC_TRUTH, 100.0 * t.soc, ["SOC truth"], [ROLE.TRUTH], "%", nd=1)
         self._lines(b, E.OUTDOOR_TRUTH, t.outdoor_temperature_c, ["outdoor truth"], [ROLE.TRUTH], "C")
+        if t.last_slot:  # the true slot means, beside the meters' readings
+            self._at(b, t, previous_slot=True)
+            self._power(b, t.last_slot, truth=True)
+            if t.slot > 0 and b.finished_truth_slot(t):
+                self._at(b, t)
+                self._power(b, t.last_slot, truth=True)
+            self._at(b, t)
 
     def _command(self, b: _Building, c) -> None:
         zones = self._zones(b, len(c.flow_kg_s))
@@ -631,6 +672,31 @@ class Recorder:
             self.rec.disconnect()
 
 
+def compact(path: Path, timeout_s: float = 120.0) -> bool:
+    """Rewrite the closed recording with Rerun's own ``rrd optimize`` (fewer, larger chunks: a smaller file
+    that opens faster); the original stays if that fails. True if the file was rewritten."""
+    import os
+    import subprocess
+    import sys
+
+    tmp = path.with_name(path.name + ".optimizing")
+    try:
+        done = subprocess.run([sys.executable, "-m", "rerun", "rrd", "optimize", str(path), "-o", str(tmp)],
+                              capture_output=True, text=True, timeout=timeout_s)
+    except (OSError, subprocess.TimeoutExpired) as e:
+        log.warning("record: could not compact %s: %s", path, e)
+        tmp.unlink(missing_ok=True)
+        return False
+    if done.returncode != 0 or not tmp.is_file() or tmp.stat().st_size == 0:
+        log.warning("record: could not compact %s: %s", path, done.stderr.strip()[-300:])
+        tmp.unlink(missing_ok=True)
+        return False
+    before, after = path.stat().st_size, tmp.stat().st_size
+    os.replace(tmp, path)
+    log.info("record: compacted %s: %.2f MB -> %.2f MB", path, before / 1e6, after / 1e6)
+    return True
+
+
 @dataclass(frozen=True)
 class _Token:
     """A liveliness change, queued with the messages."""
@@ -715,6 +781,7 @@ def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", live:
         finally:
             live_sub.undeclare()
             recorder.close()
+    compact(path)
     total = sum(recorder.counts.values())
     log.info("record: %d messages in %.1f s into %s", total, time.perf_counter() - t0, path)
     return {"path": str(path), "messages": total, "counts": dict(recorder.counts), "rejected": dict(recorder.rejected),

@@ -114,7 +114,7 @@ def test_every_measurement_is_recorded_and_inspect_recomputes_the_kpis(live, sim
     assert slots == list(range(49))
     assert "sim_time" in info["timelines"] and info["blueprints"] >= 1
     assert info["sim_time_s"] == [0.0, 86400.0]
-    assert f"{key}/measurement/zone_temperature_c" in info["static_entities"]  # styling logged once, statically
+    assert f"{key}/measurement/zone_temperature_c/z1" in info["static_entities"]  # styling logged once, statically
     bld = info["buildings"][key]
     assert bld["config"]
     assert_kpis_equal(bld["kpis"], simulated_once_a_slot, rtol=1e-9)  # from the measurement stream

@@ -37,8 +37,8 @@ def test_sample_recording_is_small_complete_and_styled(sample):
     assert sample["messages"][f"{KEY}/measurement"] == 49 and sample["messages"][f"{KEY}/command"] == 48
     assert sample["messages"][f"{KEY}/estimate"] == 49 and sample["messages"][f"{KEY}/forecast"] == 48
     assert sample["blueprints"] >= 1 and "sim_time" in sample["timelines"]
-    for entity in ("measurement/zone_temperature_c", "estimate/zone_temperature_c", "truth/zone_temperature_c",
-                   "measurement/power_kw", "measurement/comfort_c"):
+    for entity in ("measurement/zone_temperature_c/z1", "estimate/zone_temperature_c/z1",
+                   "truth/zone_temperature_c/z7", "measurement/power_kw/grid", "measurement/comfort_c"):
         assert f"{KEY}/{entity}" in sample["static_entities"], entity  # names and colours, logged once
     b = sample["buildings"][KEY]
     assert b["fallback_slots"] == [] and b["config"]
