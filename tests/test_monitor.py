@@ -186,6 +186,10 @@ def test_query_matching_follows_rerun_rules():
     assert not query_matches(["/a/*"], "/", "a/b")            # a star that is not /** is a literal character
     assert query_matches(["$origin/**"], "/x/y", "x/y/z") and not query_matches(["$origin/**"], "/x/y", "x/z")
     assert not query_matches([], "/", "a")                     # no rule: nothing
+    # the most specific rule wins, wherever it stands; of equals, the last
+    assert not query_matches(["- /a/b", "+ /a/**"], "/", "a/b") and query_matches(["- /a/b", "+ /a/**"], "/", "a/c")
+    assert query_matches(["- /a/**", "+ /a/**"], "/", "a/b") and not query_matches(["+ /a/**", "- /a/**"], "/", "a/b")
+    assert not query_matches(["- /a/b/**", "+ /a/**"], "/", "a/b/c")
 
 
 def test_a_panel_whose_query_matches_nothing_is_found(tmp_path):
@@ -258,8 +262,9 @@ def test_fallback_solver_and_rejection_events():
     assert "(32 so far)" in thinned[31][0].text and thinned[39] == []
 
 
-def test_the_recorder_survives_a_message_it_cannot_draw(tmp_path):
-    """Before a building's config is in, a payload may validate with another number of zones."""
+def test_the_recorder_survives_a_message_it_cannot_draw(tmp_path, monkeypatch):
+    """Before a building's config is in, a payload may validate with another number of zones; and whatever
+    drawing a valid message raises, the recorder counts it as rejected and goes on."""
     recorder = Recorder(tmp_path / "odd.rrd")
     for slot, temps in ((0, [24.0] * 7), (1, [24.0] * 3), (2, [24.0] * 7)):
         m = _measurement(slot, temps)
@@ -268,6 +273,22 @@ def test_the_recorder_survives_a_message_it_cannot_draw(tmp_path):
     info = inspect_recording(tmp_path / "odd.rrd")
     assert info["messages"]["cotwin/kolkata/b1/measurement"] == 2  # the odd one is recorded, and set apart
     assert info["recorded_unfit"]["cotwin/kolkata/b1/measurement"] == 1
+
+    recorder = Recorder(tmp_path / "raises.rrd")
+    original = Recorder._measurement
+
+    def broken(self, b, m):
+        if m.slot == 1:
+            raise KeyError("a drawing bug")
+        original(self, b, m)
+
+    monkeypatch.setattr(Recorder, "_measurement", broken)
+    done = [recorder.message("cotwin/kolkata/b1/measurement", encode(m), m)
+            for m in (_measurement(k, [24.0] * 7) for k in range(3))]
+    recorder.close()
+    assert done == [True, False, True] and recorder.rejected == {"cotwin/kolkata/b1/measurement": 1}
+    rejected = texts(tmp_path / "raises.rrd", "/cotwin/kolkata/b1/measurement/rejected")
+    assert [tx for _, _, tx in rejected] == ["could not record it: KeyError: 'a drawing bug'"]
 
 
 # ---------------------------------------------------------------------------------------------
