@@ -106,7 +106,7 @@ class E:
     POWER = "measurement/power_kw"                     # /<series> of POWER_SERIES: steps, slot means
     POWER_TRUTH = "truth/power_kw"                     # /<series>: the true slot means
     ESTIMATE = "estimate/zone_temperature_c"           # /<zone>: with its +-2 sigma band
-    DISTURBANCE = "estimate/disturbance_kw"            # /<zone>: with its +-2 sigma band
+    DISTURBANCE = "estimate/disturbance_kw"            # /<zone>
     SOC_ESTIMATE = "estimate/soc_pct"
     TRUTH = "truth/zone_temperature_c"                 # /<zone>
     SOC_TRUTH = "truth/soc_pct"

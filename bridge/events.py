@@ -105,9 +105,9 @@ class BuildingEvents:
         fb = bool(m.fallback)
         if m.slot > 0 and fb != self.fallback:
             if fb:
-                out.append(Event("fallback", "WARN", f"{self.building}: fallback on: the slot from "
-                                 f"{_clock(m.sim_time, -m.slot_s)} ran on the twin's local thermostat (no valid "
-                                 "command in time)", previous_slot=True))
+                out.append(Event("fallback", "WARN", f"{self.building}: fallback on from "
+                                 f"{_clock(m.sim_time, -m.slot_s)}: no valid command in time, the twin's thermostat "
+                                 "runs", previous_slot=True))
             elif self.fallback:
                 out.append(Event("fallback", "INFO", f"{self.building}: fallback off: the controller's commands are "
                                  "back", previous_slot=True))

@@ -503,10 +503,8 @@ class Recorder:
             # the band of a Measurements series is one square root of its variance wide: (2 sigma)^2 draws +-2 sigma
             self._lines(b, f"{E.ESTIMATE}/{z}", t, ["estimate +- 2 sigma"], [ROLE.ESTIMATE], "C", width=2.0,
                         variances=[4.0 * max(var, 0.0)])
-            j = len(zones) + i  # the disturbance's variance follows the temperatures'
-            dvar = e.covariance[j][j] if j < len(e.covariance) else 0.0
-            self._lines(b, f"{E.DISTURBANCE}/{z}", e.disturbance_kw[i], ["disturbance estimate +- 2 sigma"],
-                        [ROLE.ESTIMATE], "kW", nd=3, variances=[4.0 * max(dvar, 0.0)])
+            self._lines(b, f"{E.DISTURBANCE}/{z}", e.disturbance_kw[i], ["disturbance estimate"], [ROLE.ESTIMATE],
+                        "kW", nd=3)
         k = 2 * len(zones)
         svar = 1e4 * e.covariance[k][k] if k < len(e.covariance) else 0.0
         self._lines(b, E.SOC_ESTIMATE, 100.0 * e.soc, ["SOC estimate +- 2 sigma"], [ROLE.ESTIMATE], "%", width=2.0,

@@ -244,7 +244,7 @@ def test_fallback_solver_and_rejection_events():
     ev.measurement(_measurement(0, [24.0]))
     on = ev.measurement(_measurement(3, [24.0], fallback=True))
     assert [lv for lv, _ in _texts(on, "fallback")] == ["WARN"]
-    assert "the slot from 01:00 ran on" in _texts(on, "fallback")[0][1]  # said by the measurement of 01:30
+    assert "fallback on from 01:00" in _texts(on, "fallback")[0][1]  # said by the measurement of 01:30
     assert _texts(ev.measurement(_measurement(4, [24.0], fallback=True)), "fallback") == []
     assert [lv for lv, _ in _texts(ev.measurement(_measurement(5, [24.0])), "fallback")] == ["INFO"]
     ok = {"status": "ok", "controller": "mpc", "diagnostics": {"status": "solved"},

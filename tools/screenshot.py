@@ -156,18 +156,19 @@ def _cursor(at: str, first: dt.datetime | None) -> dt.datetime:
     return dt.datetime.fromisoformat(at).replace(tzinfo=None)
 
 
-def scale(path: Path, width: int) -> tuple[int, int]:
-    """Scale the PNG to ``width`` pixels wide (if it is wider) and save it optimised."""
+def scale(path: Path, width: int, colours: int = 256) -> tuple[int, int]:
+    """Scale the PNG to ``width`` pixels wide (if it is wider) and save it with a palette of ``colours``
+    (a user interface has few: a third of the bytes, no visible change; 0 keeps full colour)."""
     from PIL import Image
 
     with Image.open(path) as im:
-        if im.width <= width:
-            im.convert("RGB").save(path, optimize=True)
-            return im.size
-        h = round(im.height * width / im.width)
-        small = im.convert("RGB").resize((width, h), Image.LANCZOS)
-    small.save(path, optimize=True)
-    return width, h
+        img = im.convert("RGB")
+    if img.width > width:
+        img = img.resize((width, round(img.height * width / img.width)), Image.LANCZOS)
+    if colours:
+        img = img.quantize(colors=colours, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE)
+    img.save(path, optimize=True)
+    return img.size
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -179,12 +180,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--wait", type=float, default=0.0, help="wait this long before the shot (a live stream) [s]")
     p.add_argument("--size", default="1600x1000", help="viewer window in points (default 1600x1000)")
     p.add_argument("--width", type=int, default=1600, help="largest width of the PNG in pixels (default 1600)")
+    p.add_argument("--colours", type=int, default=256, help="palette size of the PNG (0: full colour)")
     p.add_argument("--json", action="store_true", help="print one JSON line with what was done")
     args = p.parse_args(argv)
     out = Path(args.out)
     size = tuple(int(x) for x in args.size.lower().split("x"))
     info = shoot(args.source, out, size=size, tab=args.tab, at=args.time, wait_s=args.wait)
-    w, h = scale(out, args.width)
+    w, h = scale(out, args.width, args.colours)
     info.update(png_px=[w, h], png_bytes=out.stat().st_size)
     if args.json:
         print(json.dumps(info))
