@@ -278,7 +278,9 @@ def _controller(b: Logged):
                                visual_bounds=rrb.VisualBounds2D(x_range=PLOT2D_BOUNDS[0], y_range=PLOT2D_BOUNDS[1]))
              for group, unit in PLAN_GROUPS.items() if b.has(f"{E.PLAN}/{group}/lines", PLOT2D)]
     flows = _grid([_ts(b, f"{z} airflow [kg/s]", [f"{E.FLOW}/{z}"]) for z in b.zones], 7)
-    _, scalars = _diagnostic_names(b, "controller")
+    per_zone, scalars = _diagnostic_names(b, "controller")
+    zone_rows = [_grid([_ts(b, f"{z} {_label(n)}", [f"{E.diag('controller', n)}/{z}"]) for z in b.zones], 7)
+                 for n in per_zone]
     figures = [_ts(b, f"controller: {_label(n)}", [E.diag("controller", n)]) for n in scalars]
     figures.append(_ts(b, "estimator: update [ms]", [E.diag("estimator", "update_ms")]))
     forecast = (rrb.BarChartView(name="forecast price [Rs/kWh] vs hours ahead", origin=b.abs(E.FORECAST_PRICE),
@@ -286,7 +288,8 @@ def _controller(b: Logged):
                 if b.has(E.FORECAST_PRICE, BARS) else None)
     figures = _grid([forecast, *figures], 4)
     row_plans = _stack(plans, [1.0] * len(plans), horizontal=True) if plans else None
-    return _stack([row_plans, flows, figures], [3.0, 1.3, 2.0], name="controller")
+    return _stack([row_plans, flows, *zone_rows, figures], [3.0, 1.3, *[1.0] * len(zone_rows), 2.0],
+                  name="controller")
 
 
 def _diagnostic_names(b: Logged, role: str) -> tuple[list[str], list[str]]:

@@ -98,6 +98,10 @@ def cmd_record(args) -> int:
 
     out = run_recorder(path=args.out, site=args.site, live=live, on_ready=ready, **zo)
     _print(out, args.json, f"cotwin record: {out['messages']} messages into {out['path']}")
+    if not out["messages"]:  # said, and a failure: nothing of site args.site reached the recorder
+        _say(f"cotwin record: no message of site {args.site!r} arrived (endpoints: listen {zo['listen']}, connect "
+             f"{zo['connect']}); is a run going, on this site?")
+        return 1
     return 0
 
 

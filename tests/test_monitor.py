@@ -31,7 +31,7 @@ from bridge.events import COMFORT_MARGIN_K, BuildingEvents
 from bridge.inspect_rrd import empty_views, inspect_recording, query_matches, read_recording
 from bridge.keys import Keys
 from bridge.launcher import RunOptions, run
-from bridge.messages import LastSlot, Measurement, decode, encode, header_for
+from bridge.messages import Diagnostics, LastSlot, Measurement, decode, encode, header_for
 from bridge.recorder import Recorder, resolve_port
 from bridge.session import loopback_endpoint, zenoh_config
 
@@ -291,6 +291,30 @@ def test_the_recorder_survives_a_message_it_cannot_draw(tmp_path, monkeypatch):
     assert [tx for _, _, tx in rejected] == ["could not record it: KeyError: 'a drawing bug'"]
 
 
+def test_new_diagnostics_get_panels_without_code_changes(tmp_path):
+    """The calibration's shadow-mode figures (``residual_c`` per zone, ``drift_score``) under the estimator's
+    diagnostics, and a controller's per-zone figure, appear as panels as soon as they are published."""
+    zones = [f"z{i + 1}" for i in range(7)]
+    recorder = Recorder(tmp_path / "hooks.rrd")
+    m = _measurement(0, [24.0] * 7)
+    recorder.message("cotwin/kolkata/b1/measurement", encode(m), m)
+    hdr = m.header()
+    for role, data in (("estimator", {"estimator_diagnostics": {"residual_c": [0.1 * i for i in range(7)]},
+                                      "drift_score": 0.3}),
+                       ("controller", {"status": "ok", "diagnostics": {"slack_kw": [0.0] * 7, "status": "solved"}})):
+        d = Diagnostics(**hdr, role=role, data=data)
+        recorder.message(f"cotwin/kolkata/b1/diagnostics/{role}", encode(d), d)
+    recorder.close()
+    rec = read_recording(tmp_path / "hooks.rrd")
+    names = {v.name for v in rec.layout}
+    assert {f"{z} residual [C]" for z in zones} <= names and "drift score [-]" in names
+    assert {f"{z} slack [kW]" for z in zones} <= names
+    assert empty_views(rec) == []
+    residual = entity_columns(tmp_path / "hooks.rrd", "/cotwin/kolkata/b1/diagnostics/estimator/residual_c/z4",
+                              static=False)
+    assert residual["Measurements:values"] == [[0.3]]
+
+
 # ---------------------------------------------------------------------------------------------
 def test_the_event_log_shows_a_killed_controller_and_its_successor(tmp_path):
     keys = Keys("kolkata", "b1")
@@ -321,22 +345,24 @@ def test_the_event_log_shows_a_killed_controller_and_its_successor(tmp_path):
                              log=tmp_path / "recorder.log")
             procs.append(recorder)
             twin = spawn("twin", "--scenario", "kolkata-summer", "--no-sensor-noise", "--clock", "realtime",
-                         "--speed", "6000", "--timeout", "0.25", "--absent-wait", "0.25",
+                         "--speed", "3600", "--timeout", "0.25", "--absent-wait", "0.25",
                          "--wait-for", "controller,recorder", "--listen", ep_twin, "--connect", ep_test,
                          "--connect", ep_rec, log=tmp_path / "twin.log")
             procs.append(twin)
             first = spawn("control", "--controller", "rule", "--source", "measurement", "--listen", ep_c1, *every,
                           log=tmp_path / "controller1.log")
             procs.append(first)
-            assert wait_until(lambda: len(seen) >= 8, 90), "the run did not start"
+            assert wait_until(lambda: len(seen) >= 8, 120), "the run did not start"
             first.send_signal(signal.SIGKILL)  # an abrupt death: no goodbye
             first.wait(10)
-            assert wait_until(lambda: any(seen.values()), 20), "the twin did not fall back"
+            # the successor needs seconds to start (imports, the scenario): the twin falls back meanwhile
             second = spawn("control", "--controller", "rule", "--source", "measurement", "--listen", ep_c2, *every,
                            log=tmp_path / "controller2.log")
             procs.append(second)
-            twin.wait(120)
+            assert wait_until(lambda: any(seen.values()), 60), "the twin did not fall back"
+            twin.wait(180)
             assert twin.returncode == 0, (tmp_path / "twin.log").read_text()[-3000:]
+            assert not seen[48] and "commands are back" in (tmp_path / "twin.log").read_text()
             end(second)
             time.sleep(0.5)
             assert end(recorder, signal.SIGINT, 60) == 0  # Ctrl-C: a clean stop, the file closed
