@@ -286,7 +286,8 @@ def _controller(b: Logged):
     forecast = (rrb.BarChartView(name="forecast price [Rs/kWh] vs hours ahead", origin=b.abs(E.FORECAST_PRICE),
                                  plot_legend=_NO_LEGEND)
                 if b.has(E.FORECAST_PRICE, BARS) else None)
-    figures = _grid([forecast, *figures], 4)
+    figures = [f for f in (forecast, *figures) if f is not None]
+    figures = _grid(figures, 4 if len(figures) <= 12 else 5)
     row_plans = _stack(plans, [1.0] * len(plans), horizontal=True) if plans else None
     return _stack([row_plans, flows, *zone_rows, figures], [3.0, 1.3, *[1.0] * len(zone_rows), 2.0],
                   name="controller")

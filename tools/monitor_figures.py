@@ -120,11 +120,21 @@ def killed(tmp: Path) -> None:
 
 
 def live(tmp: Path) -> None:
-    """``cotwin run --serve`` at 2400 simulated seconds a wall second; a viewer opens the printed URL."""
+    """``cotwin run --serve`` at 1800 simulated seconds a wall second; a viewer opens the printed URL once
+    the run has reached 14:00 (watched through the run's local endpoint, as ``cotwin record`` joins)."""
+    import zenoh
+
+    from bridge.launcher import LOCAL_ENDPOINT
+    from bridge.messages import decode
+    from bridge.session import zenoh_config
+
+    slots: list[int] = []
+    session = zenoh.open(zenoh_config([], [LOCAL_ENDPOINT]))
+    sub = session.declare_subscriber("cotwin/kolkata/b1/measurement",
+                                     lambda s: slots.append(decode(s.payload.to_bytes(), kind="measurement").slot))
     p = subprocess.Popen([sys.executable, "-m", "bridge.cli", "run", "--serve", "--no-web", "--clock", "realtime",
-                          "--speed", "2400", "--local-endpoint", "none", "--serve-linger", "2", "--record",
-                          str(tmp / "live.rrd")], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                         text=True)
+                          "--speed", "1800", "--serve-linger", "2", "--record", str(tmp / "live.rrd")], cwd=ROOT,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     url = None
     for line in p.stderr:
         m = re.search(r"live view: rerun (rerun\+http://\S+)", line)
@@ -133,8 +143,12 @@ def live(tmp: Path) -> None:
             break
     if url is None:
         raise SystemExit("cotwin run --serve printed no URL")
-    time.sleep(16.0)  # about 16 h of the day
+    deadline = time.monotonic() + 300
+    while max(slots, default=-1) < 28 and time.monotonic() < deadline:  # 14:00
+        time.sleep(0.1)
     shot(url, "live.png")
+    sub.undeclare()
+    session.close()
     p.stderr.close()
     p.wait(120)
 
