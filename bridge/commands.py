@@ -119,8 +119,9 @@ def cmd_run(args) -> int:
                       serve_linger_s=args.serve_linger,
                       local_endpoint=None if args.local_endpoint == "none" else args.local_endpoint or LOCAL_ENDPOINT,
                       notify=_say)
+    # a recorder that failed means a recording that may lack part of the run: not a success
     return _launch("run", run, opts, format_run, args.json,
-                   ok=lambda r: bool(r.get("complete")) and not r.get("failed_processes"))
+                   ok=lambda r: bool(r.get("complete")) and "recorder" not in r.get("failed_processes", {}))
 
 
 def _interrupt(signum, frame):

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from twin.kpi import compute_kpis
+from twin.kpi import band_violation_integral_kh, band_violation_k, compute_kpis
 from twin.trajectory import TrajectoryRecorder
 
 from .blueprint import BARS, PLOT2D, SCALARS, STATE, TEXT, VIEW_KINDS, E, Logged
@@ -504,10 +504,13 @@ def meter_noise(rec: Recorded, prefix: str, measured: dict, true: dict) -> list[
 
     Energies: every slot's meter reads max(0, x + sigma Z) (power_noise_kw; the twin clips non-negative
     meters at 0), so a meter that truly reads 0 (a stopped generator, no export, PV at night) reads
-    sigma/sqrt(2 pi) on average: the measured energy is biased up. Discomfort: a reading with noise
-    (temperature_noise_c) outside the band by d is, on average, outside by E[max(0, d + sigma Z)] > d.
-    The expected gap and its spread are computed slot by slot from the truth; a gap beyond three spreads
-    is more than the noise explains (e.g. a stuck sensor).
+    sigma/sqrt(2 pi) on average: the measured energy is biased up. The expected gap and its spread are
+    computed slot by slot from the truth; a gap beyond three spreads is more than the noise explains.
+    Discomfort: the recording holds the zone temperatures once a slot, so the measured tdis integrates a
+    straight line between readings where the plant integrates its continuous trajectory; and a reading
+    with noise (temperature_noise_c) outside the band by d is outside by E[max(0, d + sigma Z)] > d on
+    average. The expected measured tdis takes both from the truth; what is left (a stuck sensor, held
+    readings) is "not what sensor noise alone predicts".
     """
     cfg = rec.config(prefix)
     sensors = (cfg.raw.get("sensors") if cfg is not None and isinstance(cfg.raw, dict) else None) or {}
@@ -538,16 +541,18 @@ def meter_noise(rec: Recorded, prefix: str, measured: dict, true: dict) -> list[
     if "tdis_kh" in measured and "tdis_kh" in true:
         row = {"kpi": "tdis_kh", "measured": float(measured["tdis_kh"]), "true": float(true["tdis_kh"]),
                "gap": float(measured["tdis_kh"]) - float(true["tdis_kh"]),
-               "noise": f"zone temperature sensors, sigma {sigma_t:g} C"}
+               "noise": f"zone temperature sensors, sigma {sigma_t:g} C; readings once a slot"}
         names = tt.zone_names
-        if sigma_t > 0 and all(f"zone_temperature_c.{z}" in tt.columns for z in names):
+        if all(f"zone_temperature_c.{z}" in tt.columns for z in names):
             lo = np.asarray(tt["comfort_lower_c"], float)[:, None]
             hi = np.asarray(tt["comfort_upper_c"], float)[:, None]
-            expect = 0.0
-            for col in ("zone_temperature_start_c", "zone_temperature_c"):
-                t = tt.zones(col)
-                h = _hinge_mean(t - hi, sigma_t) + _hinge_mean(lo - t, sigma_t)
-                expect += 0.5 * float(np.sum(h)) * slot_h
+            t0, t1 = tt.zones("zone_temperature_start_c"), tt.zones("zone_temperature_c")
+            # readings once a slot: the integral with T linear between the true start and end ...
+            expect = float(np.sum(band_violation_integral_kh(t0, t1, lo, hi, slot_h)))
+            if sigma_t > 0:  # ... and, at each reading, the hinge of a noisy value (half a slot either side)
+                for t in (t0, t1):
+                    noisy = _hinge_mean(t - hi, sigma_t) + _hinge_mean(lo - t, sigma_t)
+                    expect += 0.5 * float(np.sum(noisy - band_violation_k(t, lo, hi))) * slot_h
             row["expected_gap"] = expect - row["true"]
             row["spread"] = None
         extra = []

@@ -39,7 +39,7 @@ import numpy as np
 import rerun as rr
 import zenoh
 
-from twin.kpi import band_violation_k, discomfort_kh
+from twin.kpi import band_violation_integral_kh, band_violation_k
 
 from . import blueprint as bp
 from .blueprint import BARS, PLOT2D, ROLE, SCALARS, STATE, TEXT, E, Logged
@@ -486,8 +486,8 @@ class Recorder:
         lo = ls.comfort_lower_c if ls is not None and ls.comfort_lower_c is not None else m.comfort_lower_c
         hi = ls.comfort_upper_c if ls is not None and ls.comfort_upper_c is not None else m.comfort_upper_c
         if start is not None and ls is not None:
-            d = discomfort_kh(start[None, :], held[None, :], [lo], [hi], slot_h)
-            b.discomfort_kh += float(np.nansum(d))
+            # the readings' discomfort, T linear within the slot (inspect's measured tdis, slot by slot)
+            b.discomfort_kh += float(np.nansum(band_violation_integral_kh(start, held, lo, hi, slot_h)))
         worst = band_violation_k(held, m.comfort_lower_c, m.comfort_upper_c)
         self._at(b, m)
         colour = bp.building_colour(sorted(self.buildings).index(b.logged.prefix))
