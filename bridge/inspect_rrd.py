@@ -155,11 +155,19 @@ def _timestamp(v) -> dt.datetime | None:
 def _open(path: Path):
     """A reader of the file, salvaging what a truncated file holds (Rerun's own ``rrd merge
     --continue-on-error``, into a temporary file); (reader, what was wrong or None)."""
+    import warnings
+
     import rerun.chunk as rc
 
     try:
-        reader = rc.RrdReader(path)
-        reader.recordings()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            reader = rc.RrdReader(path)
+            reader.recordings()
+        if any("no footer" in str(w.message) for w in caught):
+            # a recorder that closes its file writes a footer (rerun-sdk 0.41); this one did not: the file
+            # stops where the recorder stopped, here at a message boundary
+            return reader, "the file has no footer: the recorder did not close it"
         return reader, None
     except Exception as e:  # noqa: BLE001 - Rerun raises its own error types for a bad file
         problem = str(e)
@@ -170,7 +178,6 @@ def _open(path: Path):
     import subprocess
     import sys
     import tempfile
-    import warnings
 
     tmp = Path(tempfile.mkdtemp(prefix="cotwin-inspect-")) / "salvaged.rrd"
     try:

@@ -20,6 +20,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import rerun as rr
 import rerun.blueprint as rrb
@@ -518,13 +519,34 @@ def test_inspect_fails_on_an_empty_truncated_or_incomplete_recording(tmp_path):
     out = cotwin("inspect", str(empty))
     assert out.returncode == 1 and "empty: no cotwin messages" in out.stderr, (out.stdout, out.stderr)
 
+    whole = inspect_recording(SAMPLE)
+    data = SAMPLE.read_bytes()
     cut = tmp_path / "cut.rrd"  # a recorder that did not close: the file ends inside a message
-    cut.write_bytes(SAMPLE.read_bytes()[: SAMPLE.stat().st_size // 2])
+    for frac in np.arange(0.30, 0.95, 0.01):  # the first cut that Rerun's reader refuses as it is
+        cut.write_bytes(data[: int(len(data) * frac)])
+        try:
+            rc.RrdReader(cut).recordings()
+        except Exception:  # noqa: BLE001 - Rerun's own error for a message cut short
+            break
+    else:
+        pytest.fail("no cut of the sample ends inside a message")
     out = cotwin("inspect", str(cut), "--json")
     assert out.returncode == 1 and "truncated" in out.stderr, out.stderr
     info = json.loads(out.stdout)
-    whole = inspect_recording(SAMPLE)
     assert info["status"] == "truncated" and 0 < sum(info["entities"].values()) < sum(whole["entities"].values())
+
+    killed = tmp_path / "killed.rrd"  # a recorder killed between two messages: whole messages, no footer
+    first = next(t for _, _, t in sorted(read_recording(SAMPLE).raw["cotwin/kolkata/b1/measurement"]))
+    subprocess.run([sys.executable, "-c", f"""
+import os, rerun as rr
+rec = rr.RecordingStream("cotwin", recording_id="killed")
+rec.set_sinks(rr.FileSink({str(killed)!r}))
+rec.log("cotwin/kolkata/b1/measurement/raw", rr.TextDocument({first!r}))
+rec.flush()
+os._exit(9)
+"""], check=False, timeout=60)
+    out = cotwin("inspect", str(killed))
+    assert out.returncode == 1 and "truncated" in out.stderr and "no footer" in out.stderr, out.stderr
 
     zero = tmp_path / "zero.rrd"
     zero.write_bytes(b"")
