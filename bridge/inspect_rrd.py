@@ -13,7 +13,8 @@ what the scenario's meter noise explains (:func:`meter_noise`).
 
 The result says whether the recording is complete (:func:`recording_status`): a file cut short (a
 recorder that did not close) is read up to the cut with Rerun's own salvage (``rerun rrd merge
---continue-on-error``) and reported as truncated; a recording with no cotwin messages is empty; one whose
+--continue-on-error``), or as it is when it ends between two messages without its footer, and reported
+as truncated; a recording with no cotwin messages is empty; one whose
 runs lack their closing measurement, or skip slots, is incomplete. ``cotwin inspect`` exits 1 for
 any of these.
 """

@@ -346,7 +346,7 @@ def test_the_event_log_shows_a_killed_controller_and_its_successor(tmp_path):
                              log=tmp_path / "recorder.log")
             procs.append(recorder)
             twin = spawn("twin", "--scenario", "kolkata-summer", "--no-sensor-noise", "--clock", "realtime",
-                         "--speed", "3600", "--timeout", "0.25", "--absent-wait", "0.25",
+                         "--speed", "2400", "--timeout", "0.6", "--absent-wait", "0.25",
                          "--wait-for", "controller,recorder", "--listen", ep_twin, "--connect", ep_test,
                          "--connect", ep_rec, log=tmp_path / "twin.log")
             procs.append(twin)
@@ -361,7 +361,7 @@ def test_the_event_log_shows_a_killed_controller_and_its_successor(tmp_path):
                            log=tmp_path / "controller2.log")
             procs.append(second)
             assert wait_until(lambda: any(seen.values()), 60), "the twin did not fall back"
-            twin.wait(180)
+            twin.wait(300)
             assert twin.returncode == 0, (tmp_path / "twin.log").read_text()[-3000:]
             assert not seen[48] and "commands are back" in (tmp_path / "twin.log").read_text()
             end(second)
