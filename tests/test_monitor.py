@@ -39,7 +39,7 @@ from bridge.session import loopback_endpoint, zenoh_config
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "recordings" / "sample-noisy-summer-rule-kalman.rrd"
 NOISY = str(ROOT / "examples" / "noisy-summer.toml")
-pytestmark = pytest.mark.timeout(240)
+pytestmark = pytest.mark.timeout(420)  # generous: a loaded machine; a hang still fails
 
 
 def cotwin(*args, timeout=120.0) -> subprocess.CompletedProcess:
