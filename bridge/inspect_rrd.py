@@ -91,7 +91,8 @@ class Recorded:
         for _slot, _t, text in self.raw.get(key, []):
             try:
                 out.append(decode(text, kind=info.kind if info else None, n_zones=n_zones,
-                                  site=info.site if info else None, building=info.building if info else None))
+                                  site=info.site if info else None, building=info.building if info else None,
+                                  legacy=True))
             except MessageError as e:
                 log.debug("inspect: a recorded payload on %s does not validate: %s", key, e)
         out.sort(key=lambda m: m.slot)
@@ -107,7 +108,7 @@ class Recorded:
             counts = collections.Counter()
             for _slot, _t, text in self.raw.get(f"{prefix}/measurement", []):
                 try:
-                    counts[len(decode(text, kind="measurement").zone_temperature_c)] += 1
+                    counts[len(decode(text, kind="measurement", legacy=True).zone_temperature_c)] += 1
                 except MessageError:
                     continue
             self._decoded[(prefix, "zones")] = counts.most_common(1)[0][0] if counts else None
@@ -118,7 +119,7 @@ class Recorded:
         if text is None:
             return None
         try:
-            return decode(text, kind="config")
+            return decode(text, kind="config", legacy=True)
         except MessageError:
             return None
 
@@ -392,7 +393,12 @@ def _meta(rec: Recorded, prefix: str, zones: list[str], slot_s: int) -> dict:
     cfg = rec.config(prefix)
     cap = math.nan
     if cfg is not None:
-        cap = float(cfg.plant.get("battery", {}).get("capacity_kwh", math.nan))
+        from .twin_node import scenario_from_config
+
+        try:
+            cap = float(scenario_from_config(cfg).params.battery.capacity_kwh)
+        except ValueError as e:
+            log.warning("inspect: the recorded config of %s does not rebuild its scenario: %s", prefix, e)
     return {"slot_s": slot_s, "battery_capacity_kwh": cap, "source": str(rec.path)}
 
 
@@ -520,8 +526,7 @@ def meter_noise(rec: Recorded, prefix: str, measured: dict, true: dict) -> list[
     average. The expected measured tdis takes both from the truth; what is left (a stuck sensor, held
     readings) is "not what sensor noise alone predicts".
     """
-    cfg = rec.config(prefix)
-    sensors = (cfg.raw.get("sensors") if cfg is not None and isinstance(cfg.raw, dict) else None) or {}
+    sensors = _sensor_spec(rec, prefix)
     tt = truth_trajectory(rec, prefix)
     if tt is None or not measured or not true:
         return []
@@ -583,6 +588,23 @@ def meter_noise(rec: Recorded, prefix: str, measured: dict, true: dict) -> list[
             row["verdict"] = "as sensor noise predicts" if abs(row["gap"] - exp) <= 0.25 * max(abs(exp), 0.05) else \
                 "not what sensor noise alone predicts"
     return out
+
+
+def _sensor_spec(rec: Recorded, prefix: str) -> dict:
+    """The scenario's sensor errors, from the recorded config (rebuilt as the processes rebuild it)."""
+    cfg = rec.config(prefix)
+    if cfg is None:
+        return {}
+    from .twin_node import scenario_from_config
+
+    try:
+        s = scenario_from_config(cfg).sensors
+    except ValueError as e:
+        log.warning("inspect: the recorded config of %s does not rebuild its scenario: %s", prefix, e)
+        return {}
+    return {"power_noise_kw": s.power_noise_kw, "temperature_noise_c": s.temperature_noise_c,
+            "dropout_probability": s.dropout_probability, "stuck_zones": list(s.stuck_zones),
+            "stuck_from_slot": s.stuck_from_slot}
 
 
 def _run_facts(rec: Recorded, prefix: str) -> dict:

@@ -224,6 +224,7 @@ class Recorder:
                 rr.serve_web_viewer(web_port=live.web_port, open_browser=False, connect_to=live.urls["grpc"])
         self.buildings: dict[str, _Building] = {}
         self.zone_names: dict[str, list[str]] = {}
+        self.runs: dict[str, tuple[int, int]] = {}  # building prefix -> (slots of the run, forecast horizon)
         self.counts: dict[str, int] = {}
         self.rejected: dict[str, int] = {}
         self.lock = threading.Lock()
@@ -373,6 +374,7 @@ class Recorder:
     def config(self, prefix: str, payload: bytes, cfg: ConfigMsg) -> None:
         with self.lock:
             self.zone_names[prefix] = list(cfg.zone_names)
+            self.runs[prefix] = (len(cfg.dates) * (86_400 // cfg.slot_s), cfg.horizon)
             self.rec.log(f"{prefix}/config/raw", rr.TextDocument(payload.decode(), media_type="application/json"),
                          static=True)
             dates = list(cfg.dates)
@@ -767,7 +769,8 @@ def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", live:
                     continue
                 prefix = f"cotwin/{info.site}/{info.building}"
                 zones = recorder.zone_names.get(prefix)  # known once the building's config is in
-                msg = node.decode(item, n_zones=len(zones) if zones else None)
+                slots, horizon = recorder.runs.get(prefix, (None, None))
+                msg = node.decode(item, n_zones=len(zones) if zones else None, slots=slots, horizon=horizon)
                 if msg is None:
                     recorder.rejected_payload(item.key, item.payload,
                                               node.counters.last_error.get(info.label, "invalid"))

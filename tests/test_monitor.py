@@ -560,7 +560,7 @@ os._exit(9)
                   if "diagnostics" not in key)
     for slot, key, text in rows:
         if slot < 10:
-            recorder.message(key, text.encode(), decode(text))
+            recorder.message(key, text.encode(), decode(text, legacy=True))
     recorder.close()
     out = cotwin("inspect", str(partial))
     assert out.returncode == 1 and "incomplete" in out.stderr, out.stderr
