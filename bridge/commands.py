@@ -7,6 +7,7 @@ call those directly) and prints a table for people or one JSON object with ``--j
 from __future__ import annotations
 
 import json
+import os
 import signal
 import sys
 
@@ -85,8 +86,10 @@ def cmd_record(args) -> int:
 
     live = _live_stream(args)
     zo = zenoh_options(args)
-    if not zo["listen"] and not zo["connect"] and zo["mode"] == "peer":
-        # no endpoints: join a `cotwin run` on this machine (its launcher listens there), now or when it starts
+    if (not zo["listen"] and not zo["connect"] and zo["mode"] in (None, "peer") and not zo["zenoh_file"]
+            and not zo["secure"] and not os.environ.get("ZENOH_CONFIG")):
+        # no endpoints, no configuration: join an open `cotwin run` on this machine (its launcher listens
+        # there), now or when it starts
         zo["connect"], zo["listen"] = [LOCAL_ENDPOINT], [loopback_endpoint()]
         _say(f"cotwin record: joining the run on {LOCAL_ENDPOINT} (where `cotwin run` listens), now or when one "
              "starts; --connect ENDPOINT joins another")
@@ -111,7 +114,8 @@ def cmd_run(args) -> int:
     opts = RunOptions(scenario=args.scenario, controller=args.controller, options=_controller_options(args),
                       days=args.days, seed=args.seed, record=args.record, no_record=args.no_record,
                       estimator=args.estimator, buildings=args.buildings, site=args.site, listen=args.listen,
-                      connect=args.connect, mode=args.mode, codec=args.codec, clock=args.clock, speed=args.speed,
+                      connect=args.connect, mode=args.mode or "peer", zenoh_file=args.zenoh_file, secure=args.secure,
+                      router=args.router, codec=args.codec, clock=args.clock, speed=args.speed,
                       timeout_s=args.timeout, sensor_noise=not args.no_sensor_noise,
                       forecast_error=args.forecast_error, log_dir=args.log_dir, progress=not args.json,
                       serve=args.serve, grpc_port=args.grpc_port, grpc_bind=args.grpc_bind, web=not args.no_web,
@@ -174,8 +178,8 @@ def cmd_replay(args) -> int:
     opts = ReplayOptions(path=args.file, speed=args.speed, timeout_s=args.timeout, record=args.record,
                          no_record=args.no_record, controller=args.controller, options=_controller_options(args),
                          seed=args.seed, estimator=args.estimator, launch=not args.external, site=args.site,
-                         listen=args.listen, connect=args.connect, mode=args.mode, log_dir=args.log_dir,
-                         scenario=args.scenario)
+                         listen=args.listen, connect=args.connect, mode=args.mode or "peer", log_dir=args.log_dir,
+                         scenario=args.scenario, zenoh_file=args.zenoh_file, secure=args.secure)
     return _launch("replay", replay, opts, format_replay, args.json)
 
 
@@ -278,6 +282,8 @@ def add_subcommands(sub, add_controller_args) -> None:
     s.add_argument("--no-sensor-noise", action="store_true")
     s.add_argument("--forecast-error", choices=["none", "low", "medium", "high"])
     s.add_argument("--log-dir", help="keep the processes' logs here")
+    s.add_argument("--router", action="store_true",
+                   help="start a cotwin router and run every process as its client (--connect: where it connects)")
     s.add_argument("--json", action="store_true")
     s.add_argument("--local-endpoint", metavar="ENDPOINT",
                    help="also listen here if it is free, so that processes started without endpoints on this "

@@ -118,6 +118,7 @@ Money = _num(-1e12, 1e12)                # over one slot [Rs]
 Fuel = _num(0.0, 1e6)                    # over one slot [L]
 Flow = _num(0.0, 1000.0)                 # supply air [kg/s]
 Fraction = _num(0.0, 1.0)                # SOC [-]
+Humidity = _num(0.0, 0.2)                # humidity ratio [kg/kg]
 Gain = _num(-1e4, 1e4)                   # heat gain or disturbance per zone [kW]
 Millis = _num(0.0, 1e7)                  # [ms]
 Covariance = _num(-1e12, 1e12)           # [C^2], [kW^2], [-] and products
@@ -254,6 +255,10 @@ class Measurement(Message, tag="measurement"):
     """Meters of the previous slot; null at the first slot of a run. [-]"""
     flags: Annotated[list[Text], Meta(max_length=32)] = []
     """Free-form tags (e.g. "replay"). [-]"""
+    zone_humidity_kg_kg: _zones(Humidity) | None = None
+    """Zone humidity ratio readings; null where the site measures none. [kg/kg]"""
+    outdoor_humidity_kg_kg: Humidity | None = None
+    """Outdoor humidity ratio now; null if not measured. [kg/kg]"""
 
 
 class ForecastMsg(Message, tag="forecast"):
@@ -275,6 +280,12 @@ class ForecastMsg(Message, tag="forecast"):
     occupied: Bools
     comfort_lower_c: _series(Temperature)
     comfort_upper_c: _series(Temperature)
+    outdoor_humidity_kg_kg: _series(Humidity) | None = None
+    """Outdoor humidity ratio; null from a plant without a moisture model. [kg/kg]"""
+    ventilation_kg_s: _series(Flow) | None = None
+    """Outdoor air the occupants need (nominal schedule); null from a plant without a moisture model. [kg/s]"""
+    latent_gains_kw: _matrix(Gain) | None = None
+    """Occupants' latent heat per zone (nominal schedule); null from a plant without a moisture model. [kW]"""
 
 
 class Estimate(Message, tag="estimate"):
@@ -552,6 +563,8 @@ def _check_measurement(m: Measurement, ctx: Context) -> None:
     if m.comfort_lower_c > m.comfort_upper_c:
         raise MessageError(f"comfort_lower_c must be <= comfort_upper_c, got {m.comfort_lower_c} > "
                            f"{m.comfort_upper_c}")
+    if m.zone_humidity_kg_kg is not None:
+        _length("zone_humidity_kg_kg", m.zone_humidity_kg_kg, n)
 
 
 _SERIES = ("outdoor_c", "ghi_w_m2", "pv_kw", "non_hvac_kw", "price_rs_per_kwh", "sell_price_rs_per_kwh",
@@ -566,8 +579,14 @@ def _check_forecast(m: ForecastMsg, ctx: Context) -> None:
         v = getattr(m, name)
         if len(v) != h:
             raise MessageError(f"{name} must hold {h} values (the horizon), got {len(v)}")
+    for name in ("outdoor_humidity_kg_kg", "ventilation_kg_s"):
+        v = getattr(m, name)
+        if v is not None and len(v) != h:
+            raise MessageError(f"{name} must hold {h} values (the horizon), got {len(v)}")
     n = _rows("solar_gains_kw", m.solar_gains_kw, h, ctx.n_zones)
     _rows("internal_gains_kw", m.internal_gains_kw, h, n)
+    if m.latent_gains_kw is not None:
+        _rows("latent_gains_kw", m.latent_gains_kw, h, n)
     if n == 0:
         raise MessageError("solar_gains_kw rows must hold one value per zone, got empty rows")
     if any(map(operator.gt, m.comfort_lower_c, m.comfort_upper_c)):

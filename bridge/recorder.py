@@ -706,8 +706,8 @@ class _Token:
 
 
 def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", live: LiveStream | None = None,
-                 listen=(), connect=(), mode: str = "peer", config_timeout_s: float = 5.0,
-                 on_ready=None) -> dict:
+                 listen=(), connect=(), mode: str | None = "peer", config_timeout_s: float = 5.0,
+                 on_ready=None, zenoh_file: str | None = None, secure: str | None = None) -> dict:
     """Record ``cotwin/<site>/**`` until SIGINT/SIGTERM; returns counts and the path.
 
     ``live``: also serve the recording to viewers (see :class:`LiveStream`); ``on_ready(recorder)`` is
@@ -717,7 +717,8 @@ def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", live:
     if path.suffix != ".rrd":
         raise ValueError(f"a recording path must end in .rrd, got {str(path)!r}")
     recorder = Recorder(path, live=live)
-    node = NodeBase("recorder", site, SITE_BUILDING, list(listen), list(connect), mode, inbox_size=100_000)
+    node = NodeBase("recorder", site, SITE_BUILDING, list(listen), list(connect), mode, inbox_size=100_000,
+                    zenoh_file=zenoh_file, secure=secure)
     node.stop.install()
     asked: set[str] = set()
 

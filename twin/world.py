@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .hvac import ventilation_kg_s
 from .occupancy import internal_loads
 from .plant import SlotInputs
 from .prices import price_profile_rs_per_kwh
@@ -22,6 +23,10 @@ from .zones import solar_gains_kw
 
 __all__ = ["DayExogenous", "World", "facade_irradiance_w_m2"]
 
+_SLOT_FIELDS = ("outdoor_c", "gains_kw", "non_hvac_kw", "pv_available_kw", "price_rs_per_kwh", "sell_price_rs_per_kwh",
+                "grid_available", "comfort_lower_c", "comfort_upper_c", "outdoor_humidity_kg_kg", "latent_gains_kw",
+                "ventilation_kg_s")
+
 
 @dataclass(frozen=True)
 class DayExogenous:
@@ -29,10 +34,14 @@ class DayExogenous:
 
     date: dt.date
     outdoor_c: np.ndarray              # (N,) [C]
+    outdoor_humidity_kg_kg: np.ndarray  # (N,) humidity ratio [kg/kg]
     ghi_w_m2: np.ndarray               # (N,) [W/m2]
     solar_gains_kw: np.ndarray         # (N, n) [kW]
     internal_gains_kw: np.ndarray      # (N, n) realised [kW]
     internal_gains_nominal_kw: np.ndarray  # (N, n) the schedule a controller may know [kW]
+    latent_gains_kw: np.ndarray        # (N, n) occupants' latent heat, realised [kW]
+    latent_gains_nominal_kw: np.ndarray  # (N, n) the schedule's [kW]
+    ventilation_kg_s: np.ndarray       # (N,) outdoor air the occupants need (the nominal schedule) [kg/s]
     non_hvac_kw: np.ndarray            # (N,) realised [kW]
     non_hvac_nominal_kw: np.ndarray    # (N,) [kW]
     pv_available_kw: np.ndarray        # (N,) [kW]
@@ -67,6 +76,7 @@ class World:
         self.scenario = scenario
         self.params = scenario.params
         self._cache: dict[dt.date, DayExogenous] = {}
+        self._slot_tab: dict = {"ids": {}}
         self._outages: dict[dt.date, list[tuple[float, float]]] = {}
         for o in scenario.outages:
             self._outages.setdefault(o.date, []).append((o.start_h, o.end_h))
@@ -118,9 +128,12 @@ class World:
                              temperature_coefficient_per_k=p.pv.temperature_coefficient_per_k, noct_c=p.pv.noct_c)
         else:  # a site without PV
             pv = np.zeros_like(poa)
-        gains, occ, nh = internal_loads(date, hours, bld.floor_area_m2, sc.loads, p.base_load_kw, realised=True)
-        gains_nom, _, nh_nom = internal_loads(date, hours, bld.floor_area_m2, sc.loads, p.base_load_kw,
-                                              realised=False)
+        gains, occ, nh, latent = internal_loads(date, hours, bld.floor_area_m2, sc.loads, p.base_load_kw,
+                                                realised=True)
+        gains_nom, _, nh_nom, latent_nom = internal_loads(date, hours, bld.floor_area_m2, sc.loads, p.base_load_kw,
+                                                 realised=False)
+        area = float(bld.floor_area_m2.sum())
+        vent = ventilation_kg_s(sc.loads.people_per_m2 * area * occ, area, occ, p.hvac)
         flat = sc.price.flat_rs_per_kwh if sc.price.source == "flat" else None
         price = price_profile_rs_per_kwh(sc.price.source, [date], slot_s=p.slot_s, seed=sc.price.seed,
                                          flat_rs_per_kwh=flat)[0]
@@ -135,36 +148,60 @@ class World:
         lo = np.where(occupied, sc.comfort.occupied_c[0], sc.comfort.unoccupied_c[0])
         hi = np.where(occupied, sc.comfort.occupied_c[1], sc.comfort.unoccupied_c[1])
         return DayExogenous(
-            date=date, outdoor_c=outdoor, ghi_w_m2=ghi, solar_gains_kw=sol, internal_gains_kw=gains,
-            internal_gains_nominal_kw=gains_nom, non_hvac_kw=nh, non_hvac_nominal_kw=nh_nom,
+            date=date, outdoor_c=outdoor,
+            outdoor_humidity_kg_kg=np.asarray(weather.outdoor_humidity_ratio_kg_kg, float),
+            ghi_w_m2=ghi, solar_gains_kw=sol, internal_gains_kw=gains,
+            internal_gains_nominal_kw=gains_nom, latent_gains_kw=latent,
+            latent_gains_nominal_kw=latent_nom, ventilation_kg_s=vent,
+            non_hvac_kw=nh, non_hvac_nominal_kw=nh_nom,
             pv_available_kw=pv, occupancy=occ, price_rs_per_kwh=price,
             sell_price_rs_per_kwh=price * p.grid.sell_price_ratio, grid_available=grid_ok,
             occupied=occupied, comfort_lower_c=lo.astype(float), comfort_upper_c=hi.astype(float),
         )
 
     # ---- cutting into slots ----
+    def _slot_table_ids(self, dates) -> np.ndarray:
+        """Rows of the dates in the slot table: each date's inputs cut into slots, once, then gathered."""
+        tab = self._slot_tab
+        missing = [d for d in dict.fromkeys(dates) if d not in tab["ids"]]
+        if missing:
+            spd, s = self.slots_per_day, self.substeps
+            new: dict[str, list] = {}
+            for d in missing:
+                day = self.day(d)
+                tab["ids"][d] = len(tab["ids"])
+                for key, val in (
+                    ("outdoor_c", day.outdoor_c.reshape(spd, s)),
+                    ("gains_kw", (day.solar_gains_kw + day.internal_gains_kw).reshape(spd, s, -1)),
+                    ("non_hvac_kw", day.non_hvac_kw.reshape(spd, s)),
+                    ("pv_available_kw", day.pv_available_kw.reshape(spd, s)),
+                    ("price_rs_per_kwh", day.price_rs_per_kwh), ("sell_price_rs_per_kwh", day.sell_price_rs_per_kwh),
+                    ("grid_available", day.grid_available), ("comfort_lower_c", day.comfort_lower_c),
+                    ("comfort_upper_c", day.comfort_upper_c),
+                    ("outdoor_humidity_kg_kg", day.outdoor_humidity_kg_kg.reshape(spd, s)),
+                    ("latent_gains_kw", day.latent_gains_kw.reshape(spd, s, -1)),
+                    ("ventilation_kg_s", day.ventilation_kg_s.reshape(spd, s)),
+                ):
+                    new.setdefault(key, []).append(val)
+            for key, rows in new.items():
+                add = np.stack(rows)
+                tab[key] = add if key not in tab else np.concatenate([tab[key], add])
+        return np.array([tab["ids"][d] for d in dates])
+
     def slot_inputs(self, dates, slots) -> SlotInputs:
-        """Plant inputs of one slot for a batch of buildings, building b on ``dates[b]`` at ``slots[b]``."""
-        days = [self.day(d) for d in dates]
-        slots = np.broadcast_to(np.asarray(slots, int), (len(days),))
-        s = self.substeps
-        sl = [slice(k * s, (k + 1) * s) for k in slots]
-        return SlotInputs(
-            outdoor_c=np.stack([d.outdoor_c[q] for d, q in zip(days, sl, strict=True)]),
-            gains_kw=np.stack([d.solar_gains_kw[q] + d.internal_gains_kw[q] for d, q in zip(days, sl, strict=True)]),
-            non_hvac_kw=np.stack([d.non_hvac_kw[q] for d, q in zip(days, sl, strict=True)]),
-            pv_available_kw=np.stack([d.pv_available_kw[q] for d, q in zip(days, sl, strict=True)]),
-            price_rs_per_kwh=np.array([d.price_rs_per_kwh[k] for d, k in zip(days, slots, strict=True)]),
-            sell_price_rs_per_kwh=np.array([d.sell_price_rs_per_kwh[k] for d, k in zip(days, slots, strict=True)]),
-            grid_available=np.array([d.grid_available[k] for d, k in zip(days, slots, strict=True)]),
-            comfort_lower_c=np.array([d.comfort_lower_c[k] for d, k in zip(days, slots, strict=True)]),
-            comfort_upper_c=np.array([d.comfort_upper_c[k] for d, k in zip(days, slots, strict=True)]),
-        )
+        """Plant inputs of one slot for a batch of buildings, building b on ``dates[b]`` at ``slots[b]``
+        (gathered from each date's inputs cut into slots once: a training batch has many buildings on few
+        dates)."""
+        ids = self._slot_table_ids(dates)
+        k = np.broadcast_to(np.asarray(slots, int), ids.shape)
+        tab = self._slot_tab
+        return SlotInputs(**{key: tab[key][ids, k] for key in _SLOT_FIELDS})
 
     def horizon(self, date: dt.date, slot: int, horizon: int) -> dict[str, np.ndarray]:
         """The true slot-mean series over ``horizon`` slots from (``date``, ``slot``), across midnight.
 
-        Keys: outdoor_c, ghi_w_m2, pv_kw, solar_gains_kw (H, n), internal_gains_kw (H, n) realised,
+        Keys: outdoor_c, outdoor_humidity_kg_kg, ventilation_kg_s, ghi_w_m2, pv_kw, solar_gains_kw (H, n),
+        internal_gains_kw (H, n) realised, latent_gains_kw (H, n) realised, latent_gains_nominal_kw (H, n),
         internal_gains_nominal_kw, non_hvac_kw, non_hvac_nominal_kw, price_rs_per_kwh,
         sell_price_rs_per_kwh, grid_available, occupied, comfort_lower_c, comfort_upper_c.
         """
@@ -181,6 +218,10 @@ class World:
 
             for key, val in (
                 ("outdoor_c", sub_mean(day.outdoor_c)), ("ghi_w_m2", sub_mean(day.ghi_w_m2)),
+                ("outdoor_humidity_kg_kg", sub_mean(day.outdoor_humidity_kg_kg)),
+                ("ventilation_kg_s", sub_mean(day.ventilation_kg_s)),
+                ("latent_gains_kw", sub_mean(day.latent_gains_kw)),
+                ("latent_gains_nominal_kw", sub_mean(day.latent_gains_nominal_kw)),
                 ("pv_kw", sub_mean(day.pv_available_kw)), ("solar_gains_kw", sub_mean(day.solar_gains_kw)),
                 ("internal_gains_kw", sub_mean(day.internal_gains_kw)),
                 ("internal_gains_nominal_kw", sub_mean(day.internal_gains_nominal_kw)),
