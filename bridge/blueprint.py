@@ -11,7 +11,9 @@ layout only if an entity of the kind the panel draws is there, so that no panel 
 The layout, per building (a tab of its own, or under the site overview when there are several):
 
 - **overview**: one panel per zone (readings as dots, the estimate with its +-2 sigma band, the truth
-  where the twin sends it, the comfort band as steps), the outdoor temperature beside them; the power
+  where the twin sends it, the comfort band as steps), the outdoor temperature beside them; where the
+  plant sends humidity, a row with the outdoor humidity ratio, every zone's humidity ratio and every
+  zone's relative humidity (one line per zone in the zone's colour); the power
   flows as slot means (grid, PV, battery with its command, generator with its command, HVAC, other
   load), the battery's SOC and the tariff; the state lanes (who is in charge, which zones are out of
   their band, which processes are alive) and the event log.
@@ -102,6 +104,9 @@ class E:
     COMFORT = "measurement/comfort_c"                  # lower, upper: steps
     OUTDOOR = "measurement/outdoor_temperature_c"
     SOC = "measurement/soc_pct"
+    HUMIDITY = "measurement/zone_humidity_g_kg"         # /<zone>: humidity ratio readings, in g/kg
+    RH = "measurement/zone_relative_humidity_pct"      # /<zone>: relative humidity from a zone's two readings
+    OUTDOOR_HUMIDITY = "measurement/outdoor_humidity_g_kg"
     PRICE = "measurement/price_rs_per_kwh"             # buy, sell: steps
     POWER = "measurement/power_kw"                     # /<series> of POWER_SERIES: steps, slot means
     POWER_TRUTH = "truth/power_kw"                     # /<series>: the true slot means
@@ -133,7 +138,7 @@ NOT_PLOTTED = frozenset({"commands", "errors", "from_measurement", "from_estimat
                          "fallback_slots", "stale_commands", "slot", "fallbacks", "done", "zone_temperature_std_c"})
 
 _UNITS = (("_c", "C"), ("_kw", "kW"), ("_ms", "ms"), ("_kwh", "kWh"), ("_rs", "Rs"), ("_kg_s", "kg/s"),
-          ("_pct", "%"), ("_k", "K"))
+          ("_g_kg", "g/kg"), ("_kg_kg", "kg/kg"), ("_pct", "%"), ("_k", "K"))
 
 
 def unit_of(name: str) -> str:
@@ -246,6 +251,11 @@ def _overview(b: Logged):
     for z in b.zones:
         zones.append(_ts(b, f"{z} [C]", [E.COMFORT, f"{E.ESTIMATE}/{z}", f"{E.TRUTH}/{z}", f"{E.READING}/{z}"]))
     zones.append(_ts(b, "outdoor [C]", [E.OUTDOOR_TRUTH, E.OUTDOOR]))
+    # humidity, where the plant has a moisture model: outdoor air and every zone (one line per zone, in the
+    # zone's colour, named in the tooltip)
+    humidity = [_ts(b, "outdoor humidity [g/kg]", [E.OUTDOOR_HUMIDITY]),
+                _ts(b, "zone humidity [g/kg]", [f"{E.HUMIDITY}/{z}" for z in b.zones]),
+                _ts(b, "zone relative humidity [%]", [f"{E.RH}/{z}" for z in b.zones])]
     power = [_ts(b, label, [f"{E.POWER}/{key}", f"{E.POWER_TRUTH}/{key}"] +
                  ([E.BATTERY_CMD] if key == "battery" else []) + ([E.DG_CMD] if key == "generator" else []))
              for key, label, _ in POWER_SERIES]
@@ -259,8 +269,8 @@ def _overview(b: Logged):
     bottom = _stack([_states_view("in charge, solver, processes", control, origin=b.abs(E.STATUS)),
                      _states_view("zones in their band", zone_lanes, origin=b.abs(f"{E.STATUS}/zone")),
                      _events_view("events", events)], [1.0, 1.0, 1.8], horizontal=True)
-    return _stack([_grid(zones, 4, "zone temperatures"), _grid(power, 4, "power and energy"), bottom],
-                  [4.0, 3.0, 2.4], name="overview")
+    return _stack([_grid(zones, 4, "zone temperatures"), _stack(humidity, [1.0] * 3, "humidity", horizontal=True),
+                   _grid(power, 4, "power and energy"), bottom], [4.0, 1.4, 3.0, 2.4], name="overview")
 
 
 def _estimator(b: Logged):

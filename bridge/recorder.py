@@ -8,7 +8,8 @@ defined in :mod:`bridge.blueprint`):
   inspect rebuild the messages from these); ``<b>/<kind>/rejected``: a TextLog line per payload that
   failed validation (its reason and first 200 bytes).
 - plotted signals, one entity per zone where there is one value per zone: readings, the estimate and its
-  +-2 sigma band, the truth, the comfort band, outdoor temperature, power flows (slot means, stamped at
+  +-2 sigma band, the truth, the comfort band, outdoor temperature, humidity (zones and outdoors, where
+  the plant sends it, and each zone's relative humidity), power flows (slot means, stamped at
   the slot's start and drawn as steps), SOC in %, prices, commands, disturbances, the controller's and
   estimator's numeric diagnostics (``<b>/diagnostics/<role>/<name>[/<zone>]``), the latest plan over the
   horizon drawn against hours ahead (``<b>/diagnostics/controller/plan/<group>``), the price forecast.
@@ -436,6 +437,7 @@ class Recorder:
         self._lines(b, E.COMFORT, [m.comfort_lower_c, m.comfort_upper_c], ["comfort lower", "comfort upper"],
                     [ROLE.COMFORT] * 2, "C", step=True)
         self._points(b, E.OUTDOOR, m.outdoor_temperature_c, "outdoor reading", ROLE.READING)
+        self._humidity(b, zones, m)
         if m.soc is not None:
             self._points(b, E.SOC, 100.0 * m.soc, "SOC reading", ROLE.READING, nd=1)
         self._lines(b, E.PRICE, [m.price_rs_per_kwh, m.sell_price_rs_per_kwh], ["buy", "sell"],
@@ -453,6 +455,23 @@ class Recorder:
         if m.final:
             b.finished = True
             self.rec.flush()
+
+    def _humidity(self, b: _Building, zones: list[str], m) -> None:
+        """Humidity readings (optional on the wire) in g/kg, and each zone's relative humidity from its
+        humidity and temperature readings (none in a slot without a temperature reading)."""
+        if m.outdoor_humidity_kg_kg is not None:
+            self._points(b, E.OUTDOOR_HUMIDITY, 1e3 * m.outdoor_humidity_kg_kg, "outdoor humidity reading",
+                         ROLE.READING)
+        if m.zone_humidity_kg_kg is None:
+            return
+        from twin.moisture import relative_humidity
+
+        for i, (z, w, t) in enumerate(zip(zones, m.zone_humidity_kg_kg, m.zone_temperature_c, strict=True)):
+            colour = bp.zone_colour(i)
+            self._lines(b, f"{E.HUMIDITY}/{z}", 1e3 * w, [f"{z} humidity"], [colour], "g/kg")
+            if t is not None:
+                self._lines(b, f"{E.RH}/{z}", 100.0 * float(relative_humidity(t, w)), [f"{z} RH"], [colour], "%",
+                            nd=1)
 
     def _power(self, b: _Building, ls, truth: bool = False) -> None:
         """The slot means of the power flows, measured (``last_slot`` of a measurement) or true (``last_slot``

@@ -214,9 +214,10 @@ def test_a_panel_whose_query_matches_nothing_is_found(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------
-def _measurement(slot: int, temps, *, fallback=False, lo=21.0, hi=25.0, final=False) -> Measurement:
+def _measurement(slot: int, temps, *, fallback=False, lo=21.0, hi=25.0, final=False, **humidity) -> Measurement:
     hdr = header_for("kolkata", "b1", dt.date(2024, 5, 20), slot, slot, 1800, dt.date(2024, 5, 20))
-    return Measurement(**hdr, zone_temperature_c=list(temps), outdoor_temperature_c=33.0, soc=0.5, dg_power_kw=0.0,
+    return Measurement(**hdr, **humidity, zone_temperature_c=list(temps), outdoor_temperature_c=33.0, soc=0.5,
+                       dg_power_kw=0.0,
                        price_rs_per_kwh=5.0, sell_price_rs_per_kwh=1.5, grid_available=True, comfort_lower_c=lo,
                        comfort_upper_c=hi, occupied=True, fallback=fallback, final=final,
                        last_slot=LastSlot(flow_kg_s=[0.1] * len(temps), fallback=fallback, cost_rs=2.0,
@@ -314,6 +315,38 @@ def test_new_diagnostics_get_panels_without_code_changes(tmp_path):
     residual = entity_columns(tmp_path / "hooks.rrd", "/cotwin/kolkata/b1/diagnostics/estimator/residual_c/z4",
                               static=False)
     assert residual["Measurements:values"] == [[0.3]]
+
+
+def test_humidity_is_drawn_where_the_plant_sends_it(tmp_path):
+    """Zone and outdoor humidity readings in g/kg, each zone's relative humidity from its two readings (none
+    where the temperature reading is missing), in a humidity row of the overview; no row without them."""
+    recorder = Recorder(tmp_path / "humid.rrd")
+    for slot, temps in ((0, [26.0, 24.0]), (1, [None, 24.0])):
+        m = _measurement(slot, temps, zone_humidity_kg_kg=[0.0120, 0.0095], outdoor_humidity_kg_kg=0.0210)
+        recorder.message("cotwin/kolkata/b1/measurement", encode(m), decode(encode(m)))
+    recorder.close()
+    b = "/cotwin/kolkata/b1/measurement"
+
+    def values(entity):
+        return [v[0] for v in entity_columns(tmp_path / "humid.rrd", entity, static=False)["Measurements:values"]]
+
+    assert values(f"{b}/zone_humidity_g_kg/z1") == [12.0, 12.0] and values(f"{b}/zone_humidity_g_kg/z2") == [9.5, 9.5]
+    assert [v[0] for v in entity_columns(tmp_path / "humid.rrd", f"{b}/outdoor_humidity_g_kg",
+                                         static=False)["Scalars:scalars"]] == [21.0, 21.0]
+    # by hand: p_w = 101325 W / (0.622 + W) = 1917.8 Pa; p_ws(26 C) = 3363 Pa (ASHRAE's table): 57.0 %
+    assert values(f"{b}/zone_relative_humidity_pct/z1") == [pytest.approx(57.0, abs=0.15)]  # slot 1: no reading
+    assert len(values(f"{b}/zone_relative_humidity_pct/z2")) == 2
+    rec = read_recording(tmp_path / "humid.rrd")
+    names = {v.name for v in rec.layout}
+    assert {"outdoor humidity [g/kg]", "zone humidity [g/kg]", "zone relative humidity [%]"} <= names
+    assert empty_views(rec) == []
+
+    recorder = Recorder(tmp_path / "dry.rrd")
+    for slot in range(2):
+        m = _measurement(slot, [24.0, 24.0])
+        recorder.message("cotwin/kolkata/b1/measurement", encode(m), m)
+    recorder.close()
+    assert not any("humidity" in v.name for v in read_recording(tmp_path / "dry.rrd").layout)
 
 
 # ---------------------------------------------------------------------------------------------
