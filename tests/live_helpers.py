@@ -1,8 +1,10 @@
-"""Helpers of the live tests: child processes of ``python -m bridge.cli`` and a watcher of one building's
-measurements and commands on a real Zenoh session."""
+"""Helpers of the live tests: child processes of ``python -m bridge.cli``, a watcher of one building's
+measurements and commands on a real Zenoh session, and readers of a recording's entities (Rerun's own
+reader)."""
 
 from __future__ import annotations
 
+import datetime as dt
 import os
 import signal
 import subprocess
@@ -11,6 +13,7 @@ import threading
 import time
 from pathlib import Path
 
+import rerun.chunk as rc
 import zenoh
 
 from bridge.keys import Keys
@@ -96,3 +99,25 @@ def pause(p: subprocess.Popen, seconds: float) -> None:
         time.sleep(seconds)
     finally:
         os.kill(p.pid, signal.SIGCONT)
+
+
+def entity_columns(path: Path, entity: str, static: bool | None = None) -> dict[str, list]:
+    """Every component column of one entity of a recording, rows concatenated, read with Rerun's own reader."""
+    reader = rc.RrdReader(path)
+    out: dict[str, list] = {}
+    for chunk in reader.stream(store=reader.recordings()[0]):
+        if chunk.entity_path != entity or (static is not None and chunk.is_static != static):
+            continue
+        batch = chunk.to_record_batch()
+        for name in batch.schema.names:
+            out.setdefault(name, []).extend(batch.column(name).to_pylist())
+    return out
+
+
+def texts(path: Path, entity: str) -> list[tuple[dt.datetime, str, str]]:
+    """(sim_time, level, text) of a TextLog entity of a recording, in time order."""
+    cols = entity_columns(path, entity)
+    rows = [(t.to_pydatetime().replace(tzinfo=None) if hasattr(t, "to_pydatetime") else t.replace(tzinfo=None),
+             lv[0], tx[0]) for t, lv, tx in zip(cols.get("sim_time", []), cols.get("TextLog:level", []),
+                                                cols.get("TextLog:text", []), strict=True)]
+    return sorted(rows, key=lambda r: r[0])

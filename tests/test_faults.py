@@ -16,11 +16,12 @@ current slot, taken when it injects a fault, may lag the twin's by a slot (``LAG
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 import signal
 
 import pytest
-from live_helpers import Watch, end, pause, spawn
+from live_helpers import Watch, end, entity_columns, pause, spawn, texts
 
 from bridge.inspect_rrd import inspect_recording, read_recording
 from bridge.session import loopback_endpoint
@@ -64,19 +65,25 @@ def _run_from(slots: list[int], first: int) -> range:
 
 # ---------------------------------------------------------------------------------------------
 def test_controller_killed_then_paused_the_twin_falls_back_and_hands_back(tmp_path):
-    ep_watch, ep_twin, ep_c1, ep_c2 = (loopback_endpoint() for _ in range(4))
+    """... and the recording's event log and state lanes tell it: the controller gone, fallback on and off,
+    the successor alive (the monitor's view of a killed controller, docs/monitor.md)."""
+    ep_watch, ep_twin, ep_c1, ep_c2, ep_r = (loopback_endpoint() for _ in range(5))
     watch = Watch(ep_watch)
+    rrd = tmp_path / "killed.rrd"
     procs = []
     try:
-        twin = _twin(tmp_path, ep_twin, [ep_watch])
+        twin = _twin(tmp_path, ep_twin, [ep_watch], wait_for="controller,recorder")
         procs.append(twin)
-        first = _controller(tmp_path, ep_c1, [ep_twin, ep_watch], "controller1.log")
+        rec = spawn("record", "--out", str(rrd), "--listen", ep_r, "--connect", ep_twin, "--connect", ep_watch,
+                    log=tmp_path / "recorder.log")
+        procs.append(rec)
+        first = _controller(tmp_path, ep_c1, [ep_twin, ep_watch, ep_r], "controller1.log")
         procs.append(first)
         watch.wait_slot(3, timeout=240)  # start-up: a minute or more on a loaded machine
         first.send_signal(signal.SIGKILL)          # gone: the token vanishes with the link
         first.wait(10)
         killed_at = watch.slot
-        second = _controller(tmp_path, ep_c2, [ep_twin, ep_watch], "controller2.log")
+        second = _controller(tmp_path, ep_c2, [ep_twin, ep_watch, ep_r], "controller2.log")
         procs.append(second)
         assert watch.wait_until(lambda: any(k - 1 > killed_at and not m.fallback
                                             for k, m in watch.measurements.items()), 60), \
@@ -87,6 +94,9 @@ def test_controller_killed_then_paused_the_twin_falls_back_and_hands_back(tmp_pa
         resumed_at = watch.slot
         twin.wait(240)
         assert twin.returncode == 0, (tmp_path / "twin.log").read_text()[-3000:]
+        end(second)
+        rec.send_signal(signal.SIGINT)             # Ctrl-C: a clean stop, the file closed
+        assert rec.wait(60) == 0, (tmp_path / "recorder.log").read_text()[-3000:]
     finally:
         for p in procs:
             end(p)
@@ -108,6 +118,29 @@ def test_controller_killed_then_paused_the_twin_falls_back_and_hands_back(tmp_pa
     assert "no valid command in time (controller gone)" in log   # the kill: it knew at once
     assert "no valid command in time (controller alive)" in log  # the pause: it waited the slot out
     assert log.count("commands are back") >= 2
+
+    # the recording: an event per change, at the time it happened
+    assert "Traceback" not in (tmp_path / "recorder.log").read_text()
+    key = "/cotwin/kolkata/b1"
+    fallback = texts(rrd, f"{key}/events/fallback")
+    alive = [(t, lv, tx) for t, lv, tx in texts(rrd, f"{key}/events/liveliness") if "controller" in tx]
+    gone = [t for t, lv, tx in alive if lv == "WARN" and tx.endswith("controller gone")]
+    back = [t for t, lv, tx in alive if tx.endswith("controller alive")]
+    assert len(gone) == 1 and len(back) == 2 and back[0] < gone[0] < back[1], alive  # the first, then the second
+    starts = [k for i, k in enumerate(fb) if i == 0 or fb[i - 1] != k - 1]  # each run of fallback slots
+    assert [lv for _, lv, _ in fallback] == ["WARN", "INFO"] * len(starts), (fallback, fb)  # on, then off, each time
+    t_on = [t for t, lv, _ in fallback if lv == "WARN"]
+    midnight = t_on[0].replace(hour=0, minute=0)
+    assert [round((t - midnight).total_seconds() / 1800) for t in t_on] == starts, (t_on, fb)  # at its slot
+    i = starts.index(first)
+    t_kill, t_back = t_on[i], [t for t, lv, _ in fallback if lv == "INFO"][i]
+    half = dt.timedelta(minutes=30)
+    # the death is seen within the slot the fallback starts in; the successor is alive before its commands are back
+    assert t_kill - half <= gone[0] <= t_kill + half and back[1] <= t_back + half, (alive, t_kill, t_back)
+    modes = entity_columns(rrd, f"{key}/status/mode", static=False)["StateChange:state"]
+    assert [m[0] for m in modes] == ["controller"] + ["fallback", "controller"] * len(starts), (modes, fb)
+    info = inspect_recording(rrd)
+    assert info["status"] == "complete" and info["buildings"]["cotwin/kolkata/b1"]["fallback_slots"] == fb
 
 
 def test_estimator_killed_then_paused_the_controller_uses_the_measurements_meanwhile(tmp_path):

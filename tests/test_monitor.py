@@ -1,7 +1,8 @@
 """The monitor a building engineer watches: the layout of a fresh recording read back with Rerun's own
-reader (no panel empty), the site clock, the event log (with a killed controller), the live stream (a
-Rerun client receives a run), ``cotwin record`` joining a run with no endpoints, and ``cotwin inspect``
-on whole, empty, truncated and incomplete recordings.
+reader (no panel empty), the site clock, the event log, humidity, the live stream (a Rerun client
+receives a run), ``cotwin record`` joining a run with no endpoints, and ``cotwin inspect``
+on whole, empty, truncated and incomplete recordings. The event log of a killed controller is asserted in
+tests/test_faults.py (the controller fault test records its run).
 
 Real processes over Zenoh on loopback, real .rrd files, Rerun's own reader and its own command-line client.
 """
@@ -25,16 +26,15 @@ import pytest
 import rerun as rr
 import rerun.blueprint as rrb
 import rerun.chunk as rc
-import zenoh
+from live_helpers import entity_columns, texts
 
 from bridge import blueprint as bp
 from bridge.events import COMFORT_MARGIN_K, BuildingEvents
 from bridge.inspect_rrd import empty_views, inspect_recording, query_matches, read_recording
-from bridge.keys import Keys
 from bridge.launcher import RunOptions, run
 from bridge.messages import Diagnostics, LastSlot, Measurement, decode, encode, header_for
 from bridge.recorder import Recorder, resolve_port
-from bridge.session import loopback_endpoint, zenoh_config
+from bridge.session import loopback_endpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "recordings" / "sample-noisy-summer-rule-kalman.rrd"
@@ -61,28 +61,6 @@ def end(p: subprocess.Popen, sig=signal.SIGTERM, timeout: float = 30.0) -> int |
             p.kill()
             p.wait(5)
     return p.returncode
-
-
-def entity_columns(path: Path, entity: str, static: bool | None = None) -> dict[str, list]:
-    """Every component column of one entity, rows concatenated, read with Rerun's own reader."""
-    reader = rc.RrdReader(path)
-    out: dict[str, list] = {}
-    for chunk in reader.stream(store=reader.recordings()[0]):
-        if chunk.entity_path != entity or (static is not None and chunk.is_static != static):
-            continue
-        batch = chunk.to_record_batch()
-        for name in batch.schema.names:
-            out.setdefault(name, []).extend(batch.column(name).to_pylist())
-    return out
-
-
-def texts(path: Path, entity: str) -> list[tuple[dt.datetime, str, str]]:
-    """(sim_time, level, text) of a TextLog entity, in time order."""
-    cols = entity_columns(path, entity)
-    rows = [(t.to_pydatetime().replace(tzinfo=None) if hasattr(t, "to_pydatetime") else t.replace(tzinfo=None),
-             lv[0], tx[0]) for t, lv, tx in zip(cols.get("sim_time", []), cols.get("TextLog:level", []),
-                                                cols.get("TextLog:text", []), strict=True)]
-    return sorted(rows, key=lambda r: r[0])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -347,78 +325,6 @@ def test_humidity_is_drawn_where_the_plant_sends_it(tmp_path):
         recorder.message("cotwin/kolkata/b1/measurement", encode(m), m)
     recorder.close()
     assert not any("humidity" in v.name for v in read_recording(tmp_path / "dry.rrd").layout)
-
-
-# ---------------------------------------------------------------------------------------------
-def test_the_event_log_shows_a_killed_controller_and_its_successor(tmp_path):
-    keys = Keys("kolkata", "b1")
-    ep_test, ep_twin, ep_rec, ep_c1, ep_c2 = (loopback_endpoint() for _ in range(5))
-    path = tmp_path / "killed.rrd"
-    seen: dict[int, bool] = {}
-    cv = threading.Condition()
-
-    def on_measurement(sample):
-        m = decode(sample.payload.to_bytes(), kind="measurement")
-        with cv:
-            seen[m.slot] = m.fallback
-            cv.notify_all()
-
-    def wait_until(pred, timeout):
-        deadline = time.monotonic() + timeout
-        with cv:
-            while not pred() and time.monotonic() < deadline:
-                cv.wait(0.1)
-            return pred()
-
-    every = ["--connect", ep_test, "--connect", ep_twin, "--connect", ep_rec]
-    procs = []
-    with zenoh.open(zenoh_config([ep_test], [])) as session:
-        sub = session.declare_subscriber(keys.measurement, on_measurement)
-        try:
-            recorder = spawn("record", "--out", str(path), "--listen", ep_rec, "--connect", ep_test,
-                             log=tmp_path / "recorder.log")
-            procs.append(recorder)
-            twin = spawn("twin", "--scenario", "kolkata-summer", "--no-sensor-noise", "--clock", "realtime",
-                         "--speed", "2400", "--timeout", "0.6", "--absent-wait", "0.25",
-                         "--wait-for", "controller,recorder", "--listen", ep_twin, "--connect", ep_test,
-                         "--connect", ep_rec, log=tmp_path / "twin.log")
-            procs.append(twin)
-            first = spawn("control", "--controller", "rule", "--source", "measurement", "--listen", ep_c1, *every,
-                          log=tmp_path / "controller1.log")
-            procs.append(first)
-            assert wait_until(lambda: len(seen) >= 8, 120), "the run did not start"
-            first.send_signal(signal.SIGKILL)  # an abrupt death: no goodbye
-            first.wait(10)
-            # the successor needs seconds to start (imports, the scenario): the twin falls back meanwhile
-            second = spawn("control", "--controller", "rule", "--source", "measurement", "--listen", ep_c2, *every,
-                           log=tmp_path / "controller2.log")
-            procs.append(second)
-            assert wait_until(lambda: any(seen.values()), 60), "the twin did not fall back"
-            twin.wait(300)
-            assert twin.returncode == 0, (tmp_path / "twin.log").read_text()[-3000:]
-            assert not seen[48] and "commands are back" in (tmp_path / "twin.log").read_text()
-            end(second)
-            time.sleep(0.5)
-            assert end(recorder, signal.SIGINT, 60) == 0  # Ctrl-C: a clean stop, the file closed
-        finally:
-            for p in procs:
-                end(p)
-            sub.undeclare()
-    assert "Traceback" not in (tmp_path / "recorder.log").read_text()
-    key = "/cotwin/kolkata/b1"
-    fallback = texts(path, f"{key}/events/fallback")
-    alive = [(t, lv, tx) for t, lv, tx in texts(path, f"{key}/events/liveliness") if "controller" in tx]
-    assert [lv for _, lv, _ in fallback] == ["WARN", "INFO"], fallback          # on, then off again
-    gone = [t for t, lv, tx in alive if lv == "WARN" and tx.endswith("controller gone")]
-    back = [t for t, lv, tx in alive if tx.endswith("controller alive")]
-    assert len(gone) == 1 and len(back) == 2, alive                              # the first, then the second
-    t_on, t_off = fallback[0][0], fallback[1][0]
-    assert back[0] < gone[0] <= t_on + dt.timedelta(minutes=30) and t_on < t_off and back[1] <= t_off + dt.timedelta(
-        minutes=30), (alive, fallback)
-    modes = entity_columns(path, f"{key}/status/mode", static=False)["StateChange:state"]
-    assert [m[0] for m in modes] == ["controller", "fallback", "controller"]
-    info = inspect_recording(path)
-    assert info["status"] == "complete" and info["buildings"]["cotwin/kolkata/b1"]["fallback_slots"]
 
 
 # ---------------------------------------------------------------------------------------------
