@@ -22,6 +22,8 @@ The layout, per building (a tab of its own, or under the site overview when ther
   ``residual_c`` and ``drift_score`` appear here as soon as they are published).
 - **controller**: the latest plan over the horizon (zone temperatures, powers, SOC against hours
   ahead), the airflow commands, the timings and the controller's other figures, the forecast price.
+- **<role>**, for any other process that publishes numeric diagnostics on ``diagnostics/<role>`` (a
+  calibration in shadow mode, say): its per-zone figures a row each, its scalars in a grid.
 
 The time axis is the site's wall clock (``sim_time``, a timestamp: the run's date and time of day) and
 plays a 30-minute slot per second; ``slot`` counts slots.
@@ -273,14 +275,40 @@ def _overview(b: Logged):
                    _grid(power, 4, "power and energy"), bottom], [4.0, 1.4, 3.0, 2.4], name="overview")
 
 
+def _diagnostic_rows(b: Logged, role: str) -> list:
+    """A role's plotted diagnostics: a row of per-zone panels per per-zone figure, then a grid of scalars."""
+    per_zone, scalars = _diagnostic_names(b, role)
+    rows = [_grid([_ts(b, f"{z} {_label(name)}", [f"{E.diag(role, name)}/{z}"]) for z in b.zones], 4)
+            for name in per_zone]
+    rows.append(_grid([_ts(b, _label(name), [E.diag(role, name)]) for name in scalars], 4))
+    return [r for r in rows if r is not None]
+
+
 def _estimator(b: Logged):
     rows = [_grid([_ts(b, f"{z} disturbance [kW]", [f"{E.DISTURBANCE}/{z}"]) for z in b.zones], 4)]
-    per_zone, scalars = _diagnostic_names(b, "estimator")
-    for name in per_zone:
-        rows.append(_grid([_ts(b, f"{z} {_label(name)}", [f"{E.diag('estimator', name)}/{z}"]) for z in b.zones], 4))
-    rows.append(_grid([_ts(b, _label(name), [E.diag("estimator", name)]) for name in scalars], 4))
-    rows = [r for r in rows if r is not None]
+    rows = [r for r in rows if r is not None] + _diagnostic_rows(b, "estimator")
     return _stack(rows, [1.0] * len(rows), name="estimator")
+
+
+#: roles whose diagnostics have a tab of their own by name (any other role gets one too: :func:`_other_roles`)
+_OWN_TABS = ("estimator", "controller")
+
+
+def _other_roles(b: Logged) -> list[str]:
+    """Roles other than the estimator and the controller that published plotted diagnostics (a calibration
+    running in shadow mode, a fault detector, ...), in the order they first did."""
+    roles: list[str] = []
+    for p, k in b.kinds.items():
+        parts = p.split("/")
+        if k == SCALARS and len(parts) >= 3 and parts[0] == "diagnostics" and parts[1] not in _OWN_TABS \
+                and parts[1] not in roles:
+            roles.append(parts[1])
+    return roles
+
+
+def _role_tab(b: Logged, role: str):
+    rows = _diagnostic_rows(b, role)
+    return _stack(rows, [1.0] * len(rows), name=role)
 
 
 def _controller(b: Logged):
@@ -348,7 +376,7 @@ BUILDING_TABS = ("overview", "estimator", "controller")
 
 
 def building_tabs(b: Logged, active: str | None = None) -> rrb.Tabs | None:
-    tabs = _drop_none(_overview(b), _estimator(b), _controller(b))
+    tabs = _drop_none(_overview(b), _estimator(b), _controller(b), *(_role_tab(b, r) for r in _other_roles(b)))
     names = [str(t.name) for t in tabs]
     # Rerun finds an active tab by name only among views: give containers by index
     return rrb.Tabs(*tabs, name=b.name, active_tab=names.index(active) if active in names else None) if tabs else None
@@ -363,7 +391,7 @@ def build_root(buildings: list[Logged], active: str | None = None):
     """
     parts = (active or "").split("/")
     top = parts[0] if parts[0] not in BUILDING_TABS else None
-    sub = parts[-1] if parts[-1] in BUILDING_TABS else None
+    sub = parts[-1] if parts[-1] in BUILDING_TABS or len(parts) > 1 else None  # b1/calibration: a role's tab
     names = [b.name for b in buildings]
     chosen = top if top in names else (names[0] if names else None)
     tabs = _drop_none(*(building_tabs(b, sub if b.name == chosen else None) for b in buildings))

@@ -273,7 +273,8 @@ def test_the_recorder_survives_a_message_it_cannot_draw(tmp_path, monkeypatch):
 
 def test_new_diagnostics_get_panels_without_code_changes(tmp_path):
     """The calibration's shadow-mode figures (``residual_c`` per zone, ``drift_score``) under the estimator's
-    diagnostics, and a controller's per-zone figure, appear as panels as soon as they are published."""
+    diagnostics or on a role of their own, and a controller's per-zone figure, appear as panels as soon as
+    they are published."""
     zones = [f"z{i + 1}" for i in range(7)]
     recorder = Recorder(tmp_path / "hooks.rrd")
     m = _measurement(0, [24.0] * 7)
@@ -281,7 +282,8 @@ def test_new_diagnostics_get_panels_without_code_changes(tmp_path):
     hdr = m.header()
     for role, data in (("estimator", {"estimator_diagnostics": {"residual_c": [0.1 * i for i in range(7)]},
                                       "drift_score": 0.3}),
-                       ("controller", {"status": "ok", "diagnostics": {"slack_kw": [0.0] * 7, "status": "solved"}})):
+                       ("controller", {"status": "ok", "diagnostics": {"slack_kw": [0.0] * 7, "status": "solved"}}),
+                       ("calibration", {"shadow_residual_c": [0.2] * 7, "drift_score": 0.5, "mode": "shadow"})):
         d = Diagnostics(**hdr, role=role, data=data)
         recorder.message(f"cotwin/kolkata/b1/diagnostics/{role}", encode(d), d)
     recorder.close()
@@ -289,6 +291,11 @@ def test_new_diagnostics_get_panels_without_code_changes(tmp_path):
     names = {v.name for v in rec.layout}
     assert {f"{z} residual [C]" for z in zones} <= names and "drift score [-]" in names
     assert {f"{z} slack [kW]" for z in zones} <= names
+    calibration = [v for v in rec.layout if v.name in {f"{z} shadow residual [C]" for z in zones}]
+    assert len(calibration) == 7 and all("/diagnostics/calibration/" in " ".join(v.query) for v in calibration)
+    assert sum(v.name == "drift score [-]" for v in rec.layout) == 2  # the estimator's and the calibration's
+    tabs = bp.building_tabs(recorder.buildings["cotwin/kolkata/b1"].logged)
+    assert [str(t.name) for t in tabs.contents] == ["overview", "estimator", "controller", "calibration"]
     assert empty_views(rec) == []
     residual = entity_columns(tmp_path / "hooks.rrd", "/cotwin/kolkata/b1/diagnostics/estimator/residual_c/z4",
                               static=False)
