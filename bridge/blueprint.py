@@ -272,7 +272,7 @@ def _overview(b: Logged):
                      _states_view("zones in their band", zone_lanes, origin=b.abs(f"{E.STATUS}/zone")),
                      _events_view("events", events)], [1.0, 1.0, 1.8], horizontal=True)
     return _stack([_grid(zones, 4, "zone temperatures"), _stack(humidity, [1.0] * 3, "humidity", horizontal=True),
-                   _grid(power, 4, "power and energy"), bottom], [4.0, 1.4, 3.0, 2.4], name="overview")
+                   _grid(power, 4, "power and energy"), bottom], [4.0, 1.9, 3.0, 2.4], name="overview")
 
 
 def _diagnostic_rows(b: Logged, role: str) -> list:

@@ -75,8 +75,15 @@ def fresh(tmp_path_factory):
     return Path(result["recording"])
 
 
-def test_no_panel_of_a_fresh_recording_is_empty(fresh):
-    rec = read_recording(fresh)
+@pytest.fixture(scope="module")
+def fresh_rec(fresh):
+    """The fresh recording read back once (Rerun's own reader), for the tests that look at it whole."""
+    return read_recording(fresh)
+
+
+@pytest.mark.slow
+def test_no_panel_of_a_fresh_recording_is_empty(fresh_rec):
+    rec = fresh_rec
     views = rec.layout
     assert len(views) > 100, len(views)  # two buildings' overview, estimator and controller tabs, the site
     assert empty_views(rec) == []
@@ -85,7 +92,8 @@ def test_no_panel_of_a_fresh_recording_is_empty(fresh):
         assert f"{z} [C]" in names and f"{z} disturbance [kW]" in names and f"{z} airflow [kg/s]" in names
     for n in ("outdoor [C]", "grid [kW]  + import, - export", "battery SOC [%]", "price [Rs/kWh]", "events",
               "zones in their band", "plan: temperature [C] vs hours ahead", "plan: power [kW] vs hours ahead",
-              "cost so far [Rs]", "discomfort so far [K h]", "forecast price [Rs/kWh] vs hours ahead"):
+              "cost so far [Rs]", "discomfort so far [K h]", "forecast price [Rs/kWh] vs hours ahead",
+              "outdoor humidity [g/kg]", "zone humidity [g/kg]", "zone relative humidity [%]"):
         assert n in names, n
     for v in views:
         assert v.view_class in bp.VIEW_KINDS, v
@@ -99,8 +107,9 @@ def test_no_panel_of_a_fresh_recording_is_empty(fresh):
         assert not query_matches(v.query, v.origin, f"cotwin/kolkata/{b}/measurement/zone_temperature_c/z2")
 
 
-def test_the_time_axis_is_the_site_clock_and_plays_a_slot_a_second(fresh):
-    rec = read_recording(fresh)
+@pytest.mark.slow
+def test_the_time_axis_is_the_site_clock_and_plays_a_slot_a_second(fresh_rec):
+    rec = fresh_rec
     assert rec.time_range == (dt.datetime(2024, 5, 20, 0, 0), dt.datetime(2024, 5, 21, 0, 0))
     assert rec.time_panel["timeline"] == "sim_time"
     assert rec.time_panel["playback_speed"] == 1800.0  # 30 simulated minutes a second: a day in 48 s
@@ -112,7 +121,8 @@ def _luminance(rgba: int) -> float:
     return (0.2126 * r + 0.7152 * g + 0.0722 * b) / 255.0
 
 
-def test_styles_steps_bands_and_colours_that_read_on_both_themes(fresh):
+@pytest.mark.slow
+def test_styles_steps_bands_and_colours_that_read_on_both_themes(fresh, fresh_rec):
     key = "/cotwin/kolkata/b1"
     step = rr.components.InterpolationMode.StepAfter.value
     comfort = entity_columns(fresh, f"{key}/measurement/comfort_c", static=True)
@@ -121,7 +131,7 @@ def test_styles_steps_bands_and_colours_that_read_on_both_themes(fresh):
     power = entity_columns(fresh, f"{key}/measurement/power_kw/grid", static=True)
     assert power["Measurements:interpolation_mode"] == [[step]] and power["Measurements:units"] == [["kW"]]
     # the estimate's band is +-2 sigma: its variance is 4 times the estimate's own, slot by slot
-    raw = [json.loads(t) for _, _, t in read_recording(fresh).raw[f"{key[1:]}/estimate"]]
+    raw = [json.loads(t) for _, _, t in fresh_rec.raw[f"{key[1:]}/estimate"]]
     cov = {m["slot"]: m["covariance"][2][2] for m in raw}
     est = entity_columns(fresh, f"{key}/estimate/zone_temperature_c/z3", static=False)
     for slot, var in zip(est["slot"], est["Measurements:variances"], strict=True):
@@ -140,7 +150,8 @@ def test_styles_steps_bands_and_colours_that_read_on_both_themes(fresh):
     assert seen > 100
 
 
-def test_the_noisy_run_tells_its_events(fresh):
+@pytest.mark.slow
+def test_the_noisy_run_tells_its_events(fresh, fresh_rec):
     key = "cotwin/kolkata/b1"
     sensor = texts(fresh, f"/{key}/events/sensor")
     stuck = [(t, lv) for t, lv, tx in sensor if "z6" in tx and "stuck" in tx]
@@ -150,7 +161,7 @@ def test_the_noisy_run_tells_its_events(fresh):
     assert any(lv == "WARN" and "too warm" in tx for _, lv, tx in comfort), comfort
     run_events = [tx for _, _, tx in texts(fresh, f"/{key}/events/run")]
     assert any("first measurement" in tx for tx in run_events) and any("closing" in tx for tx in run_events)
-    lanes = read_recording(fresh).kinds
+    lanes = fresh_rec.kinds
     for z in ("z1", "z7"):
         assert "state" in lanes[f"{key}/status/zone/{z}"]
     assert "state" in lanes[f"{key}/status/mode"] and "state" in lanes[f"{key}/status/solver"]
@@ -357,6 +368,7 @@ def test_a_taken_port_fails_loudly_or_is_replaced_and_said(tmp_path):
         held.close()
 
 
+@pytest.mark.slow
 def test_run_serve_streams_to_a_rerun_client_and_ends_cleanly_on_ctrl_c(tmp_path):
     """``cotwin run --serve``: the URLs are printed, Rerun's own client (``rerun URL --save``) receives the
     run as it goes, the web viewer answers, the stream stays up after the run until Ctrl-C, exit 0."""
@@ -404,6 +416,7 @@ def test_run_serve_streams_to_a_rerun_client_and_ends_cleanly_on_ctrl_c(tmp_path
     assert info["layout"]["views"] > 30 and info["layout"]["empty"] == []
 
 
+@pytest.mark.slow
 def test_record_joins_a_run_started_without_endpoints(tmp_path):
     """``cotwin record`` with no --listen/--connect joins ``cotwin run`` through tcp/127.0.0.1:7447."""
     deadline = time.monotonic() + 90  # another run of the suite may hold the port for a while
