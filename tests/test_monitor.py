@@ -238,6 +238,10 @@ def test_fallback_solver_and_rejection_events():
     assert "fallback on from 01:00" in _texts(on, "fallback")[0][1]  # said by the measurement of 01:30
     assert _texts(ev.measurement(_measurement(4, [24.0], fallback=True)), "fallback") == []
     assert [lv for lv, _ in _texts(ev.measurement(_measurement(5, [24.0])), "fallback")] == ["INFO"]
+    first = BuildingEvents("b1", ["z1"])  # the very first slot without a command is said too
+    first.measurement(_measurement(0, [24.0]))
+    assert [t for _, t in _texts(first.measurement(_measurement(1, [24.0], fallback=True)), "fallback")] == [
+        "b1: fallback on from 00:00: no valid command in time, the twin's thermostat runs"]
     ok = {"status": "ok", "controller": "mpc", "diagnostics": {"status": "solved"},
           "counters": {"rejected": {}, "last_error": {}}, "dropped": 0}
     assert _texts(ev.diagnostics("controller", ok)) == []
