@@ -176,6 +176,7 @@ def test_query_matching_follows_rerun_rules():
     assert not query_matches(["/a/*"], "/", "a/b")            # a star that is not /** is a literal character
     assert query_matches(["$origin/**"], "/x/y", "x/y/z") and not query_matches(["$origin/**"], "/x/y", "x/z")
     assert not query_matches([], "/", "a")                     # no rule: nothing
+    assert not query_matches(["+ /a/b/**"], "/", "a/bc") and query_matches(["+ /a/b/**"], "/", "a/b")  # whole parts
     # the most specific rule wins, wherever it stands; of equals, the last
     assert not query_matches(["- /a/b", "+ /a/**"], "/", "a/b") and query_matches(["- /a/b", "+ /a/**"], "/", "a/c")
     assert query_matches(["- /a/**", "+ /a/**"], "/", "a/b") and not query_matches(["+ /a/**", "- /a/**"], "/", "a/b")
