@@ -140,7 +140,7 @@ NOT_PLOTTED = frozenset({"commands", "errors", "from_measurement", "from_estimat
                          "fallback_slots", "stale_commands", "slot", "fallbacks", "done", "zone_temperature_std_c"})
 
 _UNITS = (("_c", "C"), ("_kw", "kW"), ("_ms", "ms"), ("_kwh", "kWh"), ("_rs", "Rs"), ("_kg_s", "kg/s"),
-          ("_g_kg", "g/kg"), ("_kg_kg", "kg/kg"), ("_pct", "%"), ("_k", "K"))
+          ("_g_kg", "g/kg"), ("_kg_kg", "kg/kg"), ("_pct", "%"), ("_k", "K"), ("_l", "L"))
 
 
 def unit_of(name: str) -> str:

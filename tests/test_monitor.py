@@ -318,6 +318,13 @@ def test_new_diagnostics_get_panels_without_code_changes(tmp_path):
     assert residual["Measurements:values"] == [[0.3]]
 
 
+def test_units_come_from_the_names_suffix():
+    cases = {"solve_ms": "ms", "residual_c": "C", "fuel_pred_l": "L", "zone_humidity_g_kg": "g/kg",
+             "outdoor_humidity_kg_kg": "kg/kg", "flow_kg_s": "kg/s", "grid_import_kwh": "kWh", "dg_pred_kw": "kW",
+             "soc_pct": "%", "worst_zone_k": "K", "drift_score": "-", "iterations": "-"}
+    assert {n: bp.unit_of(n) for n in cases} == cases
+
+
 def test_humidity_is_drawn_where_the_plant_sends_it(tmp_path):
     """Zone and outdoor humidity readings in g/kg, each zone's relative humidity from its two readings (none
     where the temperature reading is missing), in a humidity row of the overview; no row without them."""
