@@ -33,7 +33,7 @@ def sample():
 
 
 def test_sample_recording_is_small_complete_and_styled(sample):
-    assert SAMPLE.stat().st_size < 2_000_000
+    assert SAMPLE.stat().st_size < 2_500_000  # 2.0 MB with the humidity readings
     assert sample["messages"][f"{KEY}/measurement"] == 49 and sample["messages"][f"{KEY}/command"] == 48
     assert sample["messages"][f"{KEY}/estimate"] == 49 and sample["messages"][f"{KEY}/forecast"] == 48
     assert sample["blueprints"] >= 1 and "sim_time" in sample["timelines"]
