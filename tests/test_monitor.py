@@ -459,8 +459,19 @@ def test_record_joins_a_run_started_without_endpoints(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------
-def test_inspect_names_the_run_lists_entities_and_explains_the_meter_noise():
-    out = cotwin("inspect", str(SAMPLE), "--json")
+def inspect_cli(capsys, *args: str) -> subprocess.CompletedProcess:
+    """``cotwin inspect ARGS`` in this process (the command line's own entry point; a child process would
+    spend seconds importing): its exit code, stdout and stderr."""
+    from bridge.cli import main
+
+    capsys.readouterr()
+    rc = main(["inspect", *args])
+    out = capsys.readouterr()
+    return subprocess.CompletedProcess(["cotwin", "inspect", *args], rc, out.out, out.err)
+
+
+def test_inspect_names_the_run_lists_entities_and_explains_the_meter_noise(capsys):
+    out = inspect_cli(capsys, str(SAMPLE), "--json")
     assert out.returncode == 0, out.stderr
     info = json.loads(out.stdout)
     assert info["run"] == {"scenario": ["noisy-summer"], "controller": ["rule"], "estimator": ["kalman"],
@@ -474,20 +485,20 @@ def test_inspect_names_the_run_lists_entities_and_explains_the_meter_noise():
     # a stopped set: 48 slots of 0.5 h, its meter reading max(0, 0.2 kW x N(0,1)), of mean 0.2/sqrt(2 pi) kW
     assert dg["expected_gap"] == pytest.approx(48 * 0.5 * 0.2 / math.sqrt(2 * math.pi), rel=1e-9)
     assert dg["verdict"] == "explained by meter noise"
-    table = cotwin("inspect", str(SAMPLE)).stdout
+    table = inspect_cli(capsys, str(SAMPLE)).stdout
     assert "run: scenario noisy-summer, controller rule, estimator kalman, date(s) 2024-05-20" in table
     assert re.search(r"measurement/zone_temperature_c/\{z1\.\.z7\}\s+49 rows each", table), table
     assert re.search(r"dg_energy_kwh .*explained by meter noise", table)
 
 
-def test_inspect_fails_on_an_empty_truncated_or_incomplete_recording(tmp_path):
+def test_inspect_fails_on_an_empty_truncated_or_incomplete_recording(tmp_path, capsys):
     empty = tmp_path / "empty.rrd"  # a valid recording with no cotwin message in it
     rec = rr.RecordingStream("cotwin", recording_id="empty")
     rec.set_sinks(rr.FileSink(str(empty)))
     rec.log("something/else", rr.TextLog("hello"))
     rec.flush()
     rec.disconnect()
-    out = cotwin("inspect", str(empty))
+    out = inspect_cli(capsys, str(empty))
     assert out.returncode == 1 and "empty: no cotwin messages" in out.stderr, (out.stdout, out.stderr)
 
     whole = inspect_recording(SAMPLE)
@@ -501,7 +512,7 @@ def test_inspect_fails_on_an_empty_truncated_or_incomplete_recording(tmp_path):
             break
     else:
         pytest.fail("no cut of the sample ends inside a message")
-    out = cotwin("inspect", str(cut), "--json")
+    out = inspect_cli(capsys, str(cut), "--json")
     assert out.returncode == 1 and "truncated" in out.stderr, out.stderr
     info = json.loads(out.stdout)
     assert info["status"] == "truncated" and 0 < sum(info["entities"].values()) < sum(whole["entities"].values())
@@ -516,12 +527,12 @@ rec.log("cotwin/kolkata/b1/measurement/raw", rr.TextDocument({first!r}))
 rec.flush()
 os._exit(9)
 """], check=False, timeout=60)
-    out = cotwin("inspect", str(killed))
+    out = inspect_cli(capsys, str(killed))
     assert out.returncode == 1 and "truncated" in out.stderr and "no footer" in out.stderr, out.stderr
 
     zero = tmp_path / "zero.rrd"
     zero.write_bytes(b"")
-    out = cotwin("inspect", str(zero))
+    out = inspect_cli(capsys, str(zero))
     assert out.returncode == 2 and "the file is empty" in out.stderr
 
     partial = tmp_path / "partial.rrd"  # the first ten slots of the sample, recorded again: no closing measurement
@@ -533,7 +544,7 @@ os._exit(9)
         if slot < 10:
             recorder.message(key, text.encode(), decode(text, legacy=True))
     recorder.close()
-    out = cotwin("inspect", str(partial))
+    out = inspect_cli(capsys, str(partial))
     assert out.returncode == 1 and "incomplete" in out.stderr, out.stderr
     assert "no closing measurement: the run stops at slot 9" in out.stderr
 
