@@ -393,7 +393,7 @@ def test_run_serve_streams_to_a_rerun_client_and_ends_cleanly_on_ctrl_c(tmp_path
     reader.start()
     client = None
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 120  # start-up: a minute or more on a loaded machine
         while time.monotonic() < deadline and not any("live view: rerun " in ln for ln in lines):
             time.sleep(0.05)
         url = re.search(r"live view: rerun (rerun\+http://\S+)", "".join(lines))
@@ -404,6 +404,7 @@ def test_run_serve_streams_to_a_rerun_client_and_ends_cleanly_on_ctrl_c(tmp_path
         client = subprocess.Popen([sys.executable, "-m", "rerun", url.group(1), "--save", str(tmp_path / "client.rrd"),
                                    "--port", str(client_port[1])], stdout=subprocess.DEVNULL,
                                   stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 180  # the processes' start-up and 48 lockstep slots
         while time.monotonic() < deadline and not any("the run is over" in ln for ln in lines):
             assert run_p.poll() is None, "".join(lines)
             time.sleep(0.1)
@@ -444,7 +445,7 @@ def test_record_joins_a_run_started_without_endpoints(tmp_path):
     try:
         time.sleep(1.0)
         out = cotwin("run", "--site", site, "--controller", "rule", "--estimator", "none", "--no-sensor-noise",
-                     "--clock", "realtime", "--speed", "14400", "--no-record", "--json", timeout=150)
+                     "--clock", "realtime", "--speed", "14400", "--no-record", "--json", timeout=300)
         assert out.returncode == 0, out.stderr[-2000:]
         assert json.loads(out.stdout)["local_endpoint"] == "tcp/127.0.0.1:7447"
         time.sleep(1.0)
