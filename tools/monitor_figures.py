@@ -1,6 +1,6 @@
 """Make the monitor's recordings and screenshots for the docs, from fresh runs (``docs/monitor.md``).
 
-    python tools/monitor_figures.py                 # everything: about 3 minutes on two cores
+    python tools/monitor_figures.py                 # everything: 13 minutes on a shared 2-core machine
     python tools/monitor_figures.py --only live     # one of: sample mpc two killed live replay
 
 Writes ``recordings/sample-noisy-summer-rule-kalman.rrd`` (the shipped sample) and, in
@@ -73,8 +73,9 @@ def replay(tmp: Path) -> None:
 
 
 def killed(tmp: Path) -> None:
-    """Twin (realtime), recorder and a rule controller; the controller is killed (SIGKILL) at 04:00 and a
-    second one started three slots after the twin has fallen back."""
+    """Twin (realtime, 1.5 s a slot), recorder and a rule controller; the controller is killed (SIGKILL) at
+    04:00 and a second one started once the twin has fallen back (its start-up takes seconds, more on a
+    loaded machine: the twin runs on its fallback meanwhile). Fails if the second never took over."""
     import zenoh
 
     from bridge.messages import decode
@@ -102,13 +103,13 @@ def killed(tmp: Path) -> None:
         return subprocess.Popen([sys.executable, "-m", "bridge.cli", "-v", *args], cwd=ROOT, stdout=f, stderr=f)
 
     recorder = start("recorder", "record", "--out", str(rec), "--listen", eps[1], "--connect", eps[0])
-    twin = start("twin", "twin", "--scenario", NOISY, "--clock", "realtime", "--speed", "4000", "--timeout", "0.3",
+    twin = start("twin", "twin", "--scenario", NOISY, "--clock", "realtime", "--speed", "1200", "--timeout", "0.3",
                  "--absent-wait", "0.3", "--wait-for", "controller,recorder", "--listen", eps[0], "--connect", eps[1],
                  "--connect", eps[4])
     first = start("controller1", "control", "--controller", "rule", "--listen", eps[2], *every)
     until(lambda: max(seen, default=-1) >= 8)  # 04:00
     first.send_signal(signal.SIGKILL)
-    until(lambda: sum(seen.values()) >= 3)  # three slots on the twin's fallback
+    until(lambda: sum(seen.values()) >= 1)  # the twin is on its fallback
     second = start("controller2", "control", "--controller", "rule", "--listen", eps[3], *every)
     twin.wait(300)
     for p in (second, recorder):
@@ -116,6 +117,8 @@ def killed(tmp: Path) -> None:
         p.wait(60)
     sub.undeclare()
     session.close()
+    if seen.get(48, True):  # the closing measurement flags the last slot: the replacement never took over
+        raise SystemExit(f"the second controller did not take over before the end of the day (logs in {logs})")
     shot(rec, "killed-controller.png", "--time", "08:00")
 
 
