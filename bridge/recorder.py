@@ -408,7 +408,9 @@ class Recorder:
         prefix = f"cotwin/{info.site}/{info.building}"
         b = self._building(prefix)
         self.counts[key] = self.counts.get(key, 0) + 1
-        b.last_time = (msg.slot, _timestamp(msg.sim_time))
+        now = (msg.slot, _timestamp(msg.sim_time))
+        if b.last_time is None or now[1] >= b.last_time[1]:  # the building's latest time: a late message of an
+            b.last_time = now                                 # earlier slot does not take it back
         if b.pending:
             pending, b.pending = b.pending, []
             self._emit(b, None, pending)

@@ -318,6 +318,22 @@ def test_new_diagnostics_get_panels_without_code_changes(tmp_path):
     assert residual["Measurements:values"] == [[0.3]]
 
 
+def test_an_event_without_a_message_is_stamped_at_the_buildings_latest_time(tmp_path):
+    """A controller gone after the closing measurement is said at the run's end, even when a diagnostics
+    message of the slot before arrives last."""
+    recorder = Recorder(tmp_path / "late.rrd")
+    for m in (_measurement(47, [24.0]), _measurement(48, [24.0], final=True)):
+        recorder.message("cotwin/kolkata/b1/measurement", encode(m), m)
+    late = Diagnostics(**_measurement(47, [24.0]).header(), role="controller", data={"status": "ok"})
+    recorder.message("cotwin/kolkata/b1/diagnostics/controller", encode(late), late)
+    recorder.liveliness("cotwin/kolkata/b1/alive/controller", True)
+    recorder.liveliness("cotwin/kolkata/b1/alive/controller", False)
+    recorder.close()
+    gone = [(t, tx) for t, _, tx in texts(tmp_path / "late.rrd", "/cotwin/kolkata/b1/events/liveliness")
+            if "gone" in tx]
+    assert [t for t, _ in gone] == [dt.datetime(2024, 5, 21, 0, 0)], gone
+
+
 def test_units_come_from_the_names_suffix():
     cases = {"solve_ms": "ms", "residual_c": "C", "fuel_pred_l": "L", "zone_humidity_g_kg": "g/kg",
              "outdoor_humidity_kg_kg": "kg/kg", "flow_kg_s": "kg/s", "grid_import_kwh": "kWh", "dg_pred_kw": "kW",

@@ -40,8 +40,8 @@ sys.path.insert(0, str(ROOT))
 SETTLE_S = 1.0
 
 
-def layout_file(recording: Path, tab: str, out: Path) -> Path:
-    """A blueprint (.rbl) of the recording's layout with ``tab`` open."""
+def layout_file(recording: Path, tab: str, out: Path) -> tuple[Path, str]:
+    """A blueprint (.rbl) of the recording's layout with ``tab`` open, and its root container's id."""
     from bridge.blueprint import build_blueprint
     from bridge.inspect_rrd import logged_buildings, read_recording
     from bridge.recorder import APPLICATION_ID
@@ -49,8 +49,9 @@ def layout_file(recording: Path, tab: str, out: Path) -> Path:
     buildings = logged_buildings(read_recording(recording))
     if not buildings:
         raise SystemExit(f"{recording}: no cotwin building in the recording")
-    build_blueprint(buildings, active=tab).save(APPLICATION_ID, str(out))
-    return out
+    blueprint = build_blueprint(buildings, active=tab)
+    blueprint.save(APPLICATION_ID, str(out))
+    return out, str(blueprint.root_container.id)
 
 
 def _free_port() -> int:
@@ -71,7 +72,7 @@ def shoot(source: str, out: Path, *, size: tuple[int, int] = (1600, 1000), tab: 
 
     live = "://" in source
     end = first = None
-    payload = None
+    payload = root_id = None
     if not live:
         from bridge.inspect_rrd import read_recording
 
@@ -81,7 +82,7 @@ def shoot(source: str, out: Path, *, size: tuple[int, int] = (1600, 1000), tab: 
         first, end = rec.time_range
         payload = Path(source).read_bytes()
         if tab:
-            rbl = layout_file(Path(source), tab, Path(tempfile.mkdtemp(prefix="cotwin-shot-")) / "tab.rbl")
+            rbl, root_id = layout_file(Path(source), tab, Path(tempfile.mkdtemp(prefix="cotwin-shot-")) / "tab.rbl")
             payload += rbl.read_bytes()
     elif tab:
         raise SystemExit("--tab needs a recording file (a live stream sends its own layout)")
@@ -99,7 +100,9 @@ def shoot(source: str, out: Path, *, size: tuple[int, int] = (1600, 1000), tab: 
             viewer.stdin.close()
         client = _connect(ViewerClient, f"rerun+http://127.0.0.1:{port}/proxy", viewer, t0 + timeout_s)
         state = _wait_loaded(client, _ns(end) if end else None, t0 + timeout_s)
-        time.sleep(SETTLE_S + wait_s)  # the layout streamed after the data, and a few frames to lay it out
+        if root_id is not None:  # the layout streamed after the data: until the viewer shows it (a loaded
+            _wait_layout(client, root_id, t0 + timeout_s)  # machine takes its time)
+        time.sleep(SETTLE_S + wait_s)  # a few frames to lay it out
         if at:
             when = _cursor(at, first)
             client.set_time("sim_time", timestamp=when.replace(tzinfo=dt.UTC), play_state="paused")
@@ -145,6 +148,19 @@ def _wait_loaded(client, end_ns: int | None, deadline: float):
         if time.perf_counter() > deadline:
             raise SystemExit(f"the viewer did not finish loading (timelines {ends}, loading {state.loading})")
         time.sleep(0.2)
+
+
+def _wait_layout(client, root_id: str, deadline: float) -> None:
+    """Until the viewer's blueprint is the one whose root container is ``root_id``."""
+    while True:
+        try:
+            if root_id in json.dumps(client.get_blueprint().blueprint):
+                return
+        except Exception:  # noqa: BLE001 - the recording's own blueprint not settled yet
+            pass
+        if time.perf_counter() > deadline:
+            raise SystemExit("the viewer did not take the layout with the tab asked for")
+        time.sleep(0.3)
 
 
 def _cursor(at: str, first: dt.datetime | None) -> dt.datetime:
