@@ -23,6 +23,13 @@ def _print(obj, as_json: bool, text: str | None = None) -> None:
 
 
 # ---------------------------------------------------------------------------------------------
+def _buildings(args) -> list[str] | None:
+    """``--buildings`` (a count or a list of ids) of a process serving several buildings, else None."""
+    from .fleet import parse_buildings
+
+    return parse_buildings(args.buildings) if args.buildings else None
+
+
 def cmd_twin(args) -> int:
     from .twin_node import TwinOptions, run_twin
 
@@ -31,36 +38,43 @@ def cmd_twin(args) -> int:
                        forecast_error=args.forecast_error, sensor_noise=not args.no_sensor_noise,
                        building_index=args.building_index, wait_for=[r for r in args.wait_for.split(",") if r],
                        start_timeout_s=args.start_timeout, summary=args.summary, trajectory=args.out)
-    summary = run_twin(opts, site=args.site, building=args.building, **zenoh_options(args))
-    short = {k: summary[k] for k in ("site", "building", "scenario", "slots", "complete", "fallback_slots",
-                                     "latency_ms", "kpis")}
+    ids = _buildings(args)
+    out = run_twin(opts, site=args.site, building=args.building, buildings=ids, **zenoh_options(args))
+    summaries = out if ids else {args.building: out}
+    short = {b: {k: s[k] for k in ("site", "building", "scenario", "slots", "complete", "fallback_slots",
+                                   "latency_ms", "kpis")} for b, s in summaries.items()}
     if args.json:
-        print(json.dumps(short))
+        print(json.dumps(short if ids else short[args.building]))
     else:
         from twin.kpi import format_kpi_table
 
-        print(format_kpi_table(summary["kpis"], f"cotwin twin {args.building}: {summary['slots']} slots, "
-                                                f"{len(summary['fallback_slots'])} on fallback"))
+        for b, s in summaries.items():
+            print(format_kpi_table(s["kpis"], f"cotwin twin {b}: {s['slots']} slots, "
+                                              f"{len(s['fallback_slots'])} on fallback"))
     return 0
 
 
 def cmd_estimate(args) -> int:
     from .estimator_node import run_estimator
 
+    ids = _buildings(args)
     out = run_estimator(site=args.site, building=args.building, estimator=args.estimator, scenario=args.scenario,
-                        config_timeout_s=args.config_timeout, **zenoh_options(args))
-    _print(out, args.json, f"cotwin estimate: {out['estimates']} estimates published")
+                        config_timeout_s=args.config_timeout, buildings=ids, **zenoh_options(args))
+    n = sum(o.get("estimates", 0) for o in out.values()) if ids else out["estimates"]
+    _print(out, args.json, f"cotwin estimate: {n} estimates published")
     return 0
 
 
 def cmd_control(args) -> int:
     from .controller_node import run_controller
 
+    ids = _buildings(args)
     out = run_controller(site=args.site, building=args.building, controller=args.controller,
                          options=_controller_options(args), seed=args.seed, source=args.source,
                          scenario=args.scenario, estimate_wait_s=args.estimate_wait,
-                         config_timeout_s=args.config_timeout, **zenoh_options(args))
-    _print(out, args.json, f"cotwin control: {out['commands']} commands published")
+                         config_timeout_s=args.config_timeout, buildings=ids, **zenoh_options(args))
+    n = sum(o.get("commands", 0) for o in out.values()) if ids else out["commands"]
+    _print(out, args.json, f"cotwin control: {n} commands published")
     return 0
 
 
@@ -125,6 +139,12 @@ def cmd_replay(args) -> int:
     return _launch("replay", replay, opts, format_replay, args.json)
 
 
+def _buildings_arg(s) -> None:
+    s.add_argument("--buildings", metavar="N|b1,b2,...",
+                   help="serve several buildings from this one process: a count (b1..bN) or a list of ids "
+                        "(instead of --building)")
+
+
 # ---------------------------------------------------------------------------------------------
 def _scenario_arg(s, required_default: str | None = "kolkata-summer") -> None:
     if required_default:
@@ -153,9 +173,11 @@ def add_subcommands(sub, add_controller_args) -> None:
     s.add_argument("--building-index", type=int, default=0, help="offsets the sensor seed in a fleet")
     s.add_argument("--wait-for", default="", help="roles to wait for before slot 0, e.g. controller,recorder")
     s.add_argument("--start-timeout", type=float, default=60.0)
-    s.add_argument("--summary", help="write the summary JSON here at the end")
+    s.add_argument("--summary", help="write the summary JSON here at the end ({building} in the path: one file "
+                                     "per building of a fleet twin)")
     s.add_argument("--out", help="write the trajectory (.csv or .parquet) here at the end")
     s.add_argument("--json", action="store_true")
+    _buildings_arg(s)
     add_zenoh_args(s)
     s.set_defaults(func=cmd_twin)
 
@@ -164,6 +186,7 @@ def add_subcommands(sub, add_controller_args) -> None:
     s.add_argument("--estimator", choices=estimator_names(), default="kalman", help=estimator_help())
     s.add_argument("--config-timeout", type=float, default=60.0)
     s.add_argument("--json", action="store_true")
+    _buildings_arg(s)
     add_zenoh_args(s)
     s.set_defaults(func=cmd_estimate)
 
@@ -177,6 +200,7 @@ def add_subcommands(sub, add_controller_args) -> None:
     s.add_argument("--config-timeout", type=float, default=60.0)
     s.add_argument("--json", action="store_true")
     add_controller_args(s)
+    _buildings_arg(s)
     add_zenoh_args(s)
     s.set_defaults(func=cmd_control)
 

@@ -55,18 +55,36 @@ class _Slot:
         self.t_m: float | None = None  # arrival of the measurement
 
 
-def run_controller(*, site: str, building: str, controller: str = "rule", options: dict | None = None, seed: int = 0,
-                   source: str = "measurement", scenario: str | Scenario | None = None, listen=(), connect=(),
-                   mode: str | None = "peer", estimate_wait_s: float = 2.0, config_timeout_s: float = 60.0,
-                   zenoh_file: str | None = None, secure: str | None = None) -> dict:
-    """Run the controller node until SIGINT/SIGTERM; returns its counters."""
+def run_controller(*, site: str, building: str = "b1", controller: str = "rule", options: dict | None = None,
+                   seed: int = 0, source: str = "measurement", scenario: str | Scenario | None = None, listen=(),
+                   connect=(), mode: str | None = "peer", estimate_wait_s: float = 2.0, config_timeout_s: float = 60.0,
+                   zenoh_file: str | None = None, secure: str | None = None,
+                   buildings: list[str] | None = None) -> dict:
+    """Run the controller node until SIGINT/SIGTERM; returns its counters (with ``buildings``, a list of ids:
+    one process for all of them, one session, a controller per building, each building's loop in a thread;
+    returns each one's counters by building)."""
+    from .estimator_node import ScenarioCache
+    from .fleet import FleetSession, serve_buildings
+
     if source not in SOURCES:
         raise ValueError(f"source must be one of {SOURCES}, got {source!r}")
-    ctrl = build_controller(controller, **(options or {}))  # unknown names fail here, before any session
+    ids = list(buildings or [building])
+    # unknown names fail here, before any session
+    ctrls = {b: build_controller(controller, **(options or {})) for b in ids}
     sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
-    node = NodeBase("controller", site, building, list(listen), list(connect), mode, announce_on_enter=False,
-                    zenoh_file=zenoh_file, secure=secure)
-    node.stop.install()
+    fleet = FleetSession("controller", site, ids, list(listen), list(connect), mode, announce_on_enter=False,
+                         zenoh_file=zenoh_file, secure=secure)
+    fleet.stop.install()
+    cache = ScenarioCache()
+    with fleet:
+        out = serve_buildings(fleet, lambda node: _serve(node, ctrls[node.building], controller, seed, source, sc,
+                                                         estimate_wait_s, config_timeout_s, cache), "controller")
+    return out if buildings else out[building]
+
+
+def _serve(node: NodeBase, ctrl, controller: str, seed: int, source: str, sc: Scenario | None,
+           estimate_wait_s: float, config_timeout_s: float, cache=None) -> dict:
+    """One building's controller loop on its node, until the stop flag."""
     with node:
         keys = node.keys
         node.subscribe(keys.measurement)
@@ -75,11 +93,12 @@ def run_controller(*, site: str, building: str, controller: str = "rule", option
             node.subscribe(keys.estimate)
         node.declare(keys.command, keys.diagnostics(node.role))
         if sc is None:
-            sc, _ = fetch_scenario(node, config_timeout_s)
+            sc, _ = fetch_scenario(node, config_timeout_s, cache)
         node.n_zones = sc.n_zones
         ctrl.reset(sc, seed)
         horizon = int(getattr(ctrl, "horizon", None) or sc.params.slots_per_day)
-        log.info("controller %s for %s/%s (source %s, horizon %d)", controller, site, building, source, horizon)
+        log.info("controller %s for %s/%s (source %s, horizon %d)", controller, node.site, node.building, source,
+                 horizon)
         filler = ReadingFiller(sc.n_zones, sc.comfort.setpoint_c, sc.initial.soc)
         _warm_up(sc, horizon)
         node.announce()  # ready: the twin may start
@@ -146,10 +165,16 @@ def run_controller(*, site: str, building: str, controller: str = "rule", option
         return {"counters": node.counters.as_dict(), **stats}
 
 
+_warmed: set = set()
+
+
 def _warm_up(sc: Scenario, horizon: int) -> None:
     """Run the codec and the conversions once on a made-up slot, so that slot 0 does not pay their
-    first-call costs. The controller is not asked: a warm start from a made-up slot could change what it
-    decides at slot 0."""
+    first-call costs (once per process, scenario and horizon: a fleet's buildings share it). The controller
+    is not asked: a warm start from a made-up slot could change what it decides at slot 0."""
+    if (id(sc), horizon) in _warmed:
+        return
+    _warmed.add((id(sc), horizon))
     from twin.sim import Simulator
 
     from .convert import forecast_to_msg

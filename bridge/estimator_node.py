@@ -14,8 +14,10 @@ the covariance by one slot's process noise only, and the log says so).
 
 from __future__ import annotations
 
+import json
 import logging
 import math
+import threading
 import time
 
 import numpy as np
@@ -27,7 +29,7 @@ from .convert import estimator_input
 from .messages import ConfigMsg, Estimate, ForecastMsg, Measurement, decode, jsonable
 from .session import NodeBase
 
-__all__ = ["make_estimator", "run_estimator", "fetch_scenario"]
+__all__ = ["make_estimator", "run_estimator", "fetch_scenario", "ScenarioCache"]
 
 log = logging.getLogger("cotwin.estimate")
 
@@ -40,8 +42,9 @@ def make_estimator(kind: str, scenario: Scenario, **options):
     return make(kind, scenario, **options)
 
 
-def fetch_scenario(node: NodeBase, timeout_s: float) -> tuple[Scenario, ConfigMsg]:
-    """Ask the building's ``config`` queryable for the scenario (retrying until ``timeout_s``)."""
+def fetch_scenario(node: NodeBase, timeout_s: float, cache: ScenarioCache | None = None) -> tuple[Scenario, ConfigMsg]:
+    """Ask the building's ``config`` queryable for the scenario (retrying until ``timeout_s``); ``cache``
+    reuses the scenario an identical config answer built before."""
     from .twin_node import scenario_from_config
 
     deadline = time.monotonic() + timeout_s
@@ -54,7 +57,7 @@ def fetch_scenario(node: NodeBase, timeout_s: float) -> tuple[Scenario, ConfigMs
                 continue
             try:
                 cfg = decode(reply.ok.payload.to_bytes(), kind="config", site=node.site, building=node.building)
-                sc = scenario_from_config(cfg)
+                sc = cache.get(cfg) if cache is not None else scenario_from_config(cfg)
                 # what the run is, from now on the bounds of what this process accepts
                 node.slots = len(cfg.dates) * (86_400 // cfg.slot_s)
                 node.horizon = cfg.horizon
@@ -67,29 +70,63 @@ def fetch_scenario(node: NodeBase, timeout_s: float) -> tuple[Scenario, ConfigMs
                      "is the twin running, or pass --scenario")
 
 
-def run_estimator(*, site: str, building: str, estimator: str = "kalman", scenario: str | Scenario | None = None,
-                  listen=(), connect=(), mode: str | None = "peer", config_timeout_s: float = 60.0,
-                  options: dict | None = None, zenoh_file: str | None = None, secure: str | None = None) -> dict:
-    """Run the estimator node until SIGINT/SIGTERM; returns its counters."""
+def run_estimator(*, site: str, building: str = "b1", estimator: str = "kalman",
+                  scenario: str | Scenario | None = None, listen=(), connect=(), mode: str | None = "peer",
+                  config_timeout_s: float = 60.0, options: dict | None = None, zenoh_file: str | None = None,
+                  secure: str | None = None, buildings: list[str] | None = None) -> dict:
+    """Run the estimator node until SIGINT/SIGTERM; returns its counters (with ``buildings``, a list of ids:
+    one process for all of them, one session, each building's loop in a thread; returns each one's
+    counters by building)."""
     from controllers.registry import estimator_names
+
+    from .fleet import FleetSession, serve_buildings
 
     if estimator not in estimator_names():
         raise ValueError(f"unknown estimator {estimator!r}; known: {', '.join(estimator_names())}")
     sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
-    node = NodeBase("estimator", site, building, list(listen), list(connect), mode, announce_on_enter=False,
-                    zenoh_file=zenoh_file, secure=secure)
-    node.stop.install()
+    fleet = FleetSession("estimator", site, list(buildings or [building]), list(listen), list(connect), mode,
+                         announce_on_enter=False, zenoh_file=zenoh_file, secure=secure)
+    fleet.stop.install()
+    cache = ScenarioCache()
+    with fleet:
+        out = serve_buildings(fleet, lambda node: _serve(node, estimator, sc, options, config_timeout_s, cache),
+                              "estimator")
+    return out if buildings else out[building]
+
+
+class ScenarioCache:
+    """Scenarios rebuilt from config answers, by the tables they came from: a fleet's buildings that run the
+    same scenario build it once."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._by_tables: dict[str, Scenario] = {}
+
+    def get(self, cfg: ConfigMsg) -> Scenario:
+        from .twin_node import scenario_from_config
+
+        key = json.dumps([cfg.scenario, cfg.scenario_source, cfg.tables], sort_keys=True, default=str)
+        with self._lock:
+            sc = self._by_tables.get(key)
+            if sc is None:
+                sc = self._by_tables[key] = scenario_from_config(cfg)
+            return sc
+
+
+def _serve(node: NodeBase, estimator: str, sc: Scenario | None, options: dict | None, config_timeout_s: float,
+           cache: ScenarioCache | None = None) -> dict:
+    """One building's estimator loop on its node, until the stop flag."""
     with node:
         keys = node.keys
         node.subscribe(keys.measurement)
         node.subscribe(keys.forecast)
         node.declare(keys.estimate, keys.diagnostics(node.role))
         if sc is None:
-            sc, _ = fetch_scenario(node, config_timeout_s)
+            sc, _ = fetch_scenario(node, config_timeout_s, cache)
         node.n_zones = sc.n_zones
         est = make_estimator(estimator, sc, **(options or {}))
         node.announce()  # ready: the twin may start
-        log.info("estimator %s for %s/%s: %d zones", estimator, site, building, sc.n_zones)
+        log.info("estimator %s for %s/%s: %d zones", estimator, node.site, node.building, sc.n_zones)
         forecasts: dict[int, ForecastMsg] = {}
         previous: Measurement | None = None
         started = False

@@ -240,8 +240,9 @@ class Liveliness:
 
     def has_role(self, site: str, building: str, role: str) -> bool:
         """Whether a ``role`` token is alive for ``building`` (or for the whole site)."""
-        want = {f"cotwin/{site}/{building}/alive/{role}", f"cotwin/{site}/{SITE_BUILDING}/alive/{role}"}
-        return bool(self.alive() & want)
+        want = (f"cotwin/{site}/{building}/alive/{role}", f"cotwin/{site}/{SITE_BUILDING}/alive/{role}")
+        with self._lock:  # no copy of the set: a fleet twin asks this for every building in every slot
+            return want[0] in self._alive or want[1] in self._alive
 
     def undeclare(self) -> None:
         try:
@@ -353,6 +354,9 @@ class NodeBase:
     """A Zenoh configuration file under the options above (``--zenoh-config``; else ``$ZENOH_CONFIG``)."""
     secure: str | None = None
     """A ``cotwin certs`` folder: mutual TLS as this process's identity, the site's access control."""
+    shared: object | None = None
+    """A :class:`bridge.fleet.FleetSession` whose session (and liveliness view) this building uses instead of
+    opening its own: one process serving several buildings."""
 
     def __post_init__(self) -> None:
         check_id(self.role, "role")
@@ -381,6 +385,11 @@ class NodeBase:
 
     # -- lifecycle
     def __enter__(self) -> NodeBase:
+        if self.shared is not None:  # a building of a fleet process: its session is open already
+            self.session, self.peers = self.shared.session, self.shared.peers
+            if self.announce_on_enter:
+                self.announce()
+            return self
         conf = zenoh_config(self.listen, self.connect, self.mode, zenoh_file=self.zenoh_file, secure=self.secure,
                             role=self.role, site=self.site, building=self.building)
         try:
@@ -406,7 +415,7 @@ class NodeBase:
                 sub.undeclare()
             except Exception:  # noqa: BLE001
                 pass
-        if self.peers is not None:
+        if self.peers is not None and self.shared is None:
             self.peers.undeclare()
         if self._token is not None:
             try:
@@ -418,10 +427,10 @@ class NodeBase:
                 pub.undeclare()
             except Exception:  # noqa: BLE001
                 pass
-        if self.session is not None:
+        if self.session is not None and self.shared is None:
             self.session.close()
-            self.session = None
-        log.info("%s: closed", self.role)
+        self.session = None
+        log.info("%s %s: closed", self.role, self.building)
 
     def announce(self) -> None:
         """Declare this process's liveliness token (once)."""

@@ -20,6 +20,7 @@ The plant runs through :class:`twin.sim.Simulator`, the same object ``cotwin sim
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import json
 import logging
@@ -36,14 +37,15 @@ from twin.interface import Observation
 from twin.kpi import compute_kpis
 from twin.scenario import Scenario, load_scenario, self_contained_tables
 from twin.sensors import SensorModel
-from twin.sim import Simulator, run_dates
+from twin.sim import Simulator, run_dates, step_many
 from twin.world import World
 
 from .convert import ReadingFiller, forecast_to_msg, observation_from, setpoints_from
+from .keys import parse_key
 from .messages import ConfigMsg, LastSlot, Measurement, Truth, encode, header_for, jsonable
 from .session import NodeBase
 
-__all__ = ["TwinOptions", "run_twin", "config_message", "scenario_from_config"]
+__all__ = ["TwinOptions", "run_twin", "run_twins", "config_message", "scenario_from_config"]
 
 log = logging.getLogger("cotwin.twin")
 
@@ -108,18 +110,23 @@ def scenario_from_config(cfg: ConfigMsg) -> Scenario:
 
 
 class _Twin:
-    def __init__(self, opts: TwinOptions, node: NodeBase):
+    """One building of a twin process: its plant, sensors, fallback and the messages it sends and takes.
+    ``world`` (with ``scenario``): shared by a fleet's buildings; ``index``: the building's place in the fleet
+    (added to ``opts.building_index`` for its sensor seed)."""
+
+    def __init__(self, opts: TwinOptions, node: NodeBase, *, scenario: Scenario | None = None,
+                 world: World | None = None, index: int = 0):
         self.opts = opts
         self.node = node
-        sc = opts.scenario if isinstance(opts.scenario, Scenario) else load_scenario(opts.scenario)
+        sc = scenario or (opts.scenario if isinstance(opts.scenario, Scenario) else load_scenario(opts.scenario))
         self.scenario = sc
         self.dates = run_dates(sc, opts.days)
-        world = World(sc)
+        world = world or World(sc)
         self.sim = Simulator(sc, self.dates, world=world,
                              forecaster=Forecaster(world, error=opts.forecast_error, seed=None),
                              meta=dict(controller="zenoh", seed=opts.seed, building=node.building))
         self.horizon = opts.horizon or sc.params.slots_per_day
-        self.sensors = SensorModel(sc.sensors, sc.n_zones, opts.building_index, opts.sensor_noise)
+        self.sensors = SensorModel(sc.sensors, sc.n_zones, opts.building_index + index, opts.sensor_noise)
         self.fallback_ctrl = RuleBasedController()
         self.fallback_ctrl.reset(sc, opts.seed)
         self.filler = ReadingFiller(sc.n_zones, sc.comfort.setpoint_c, sc.initial.soc)
@@ -132,6 +139,8 @@ class _Twin:
         self.stale_commands = 0
         self.published = {"measurement": 0, "forecast": 0, "truth": 0}
         self.pending_diagnostics: dict | None = None
+        self.fallback = False
+        self.queryable = None
 
     def header(self, index: int) -> dict:
         spd = self.sim.slots_per_day
@@ -211,41 +220,10 @@ class _Twin:
         node.last_header = self.header(index)
         return meas, t_sent
 
-    # -- what comes in
-    def wait_command(self, index: int, t_pub: float, slot_end: float | None):
-        """The first valid command of slot ``index`` before the deadline, or None."""
+    # -- the run in steps (run_twins drives all the buildings of a process through them together)
+    def start(self) -> None:
+        """Subscribe to the commands, declare the publishers, answer config queries."""
         opts, node = self.opts, self.node
-        deadline = t_pub + opts.timeout_s
-        if slot_end is not None:
-            deadline = min(deadline, slot_end)
-        while not node.stop:
-            now = time.perf_counter()
-            limit = deadline if node.alive("controller") else min(deadline, t_pub + opts.absent_wait_s)
-            if now >= limit:
-                return None, None
-            item = node.inbox.get(limit - now)
-            if item is None:
-                continue
-            msg = node.decode(item, "command")
-            if msg is None:
-                continue
-            if msg.slot != index:
-                self.stale_commands += 1
-                node.counters.ignored["command"] += 1
-                continue
-            return msg, item.t_wall
-        return None, None
-
-    def drain_commands(self) -> None:
-        """Take any commands that arrived after their slot out of the inbox (counted as stale)."""
-        while len(self.node.inbox):
-            item = self.node.inbox.get(0)
-            if item is not None and self.node.decode(item, "command") is not None:
-                self.stale_commands += 1
-                self.node.counters.ignored["command"] += 1
-
-    def run(self) -> dict:
-        opts, node, sim = self.opts, self.node, self.sim
         keys = node.keys
         node.subscribe(keys.command)
         node.declare(keys.forecast, keys.truth, keys.measurement, keys.diagnostics(node.role))
@@ -257,62 +235,78 @@ class _Twin:
             except Exception as e:  # noqa: BLE001 - a failed reply must not hurt the twin
                 log.warning("twin: config reply failed: %s", e)
 
-        queryable = node.session.declare_queryable(keys.config, answer)
+        self.queryable = node.session.declare_queryable(keys.config, answer)
         node.extra_diagnostics = {"fallback_slots": 0, "stale_commands": 0}
-        if opts.wait_for:
-            missing = node.wait_for(opts.wait_for, opts.start_timeout_s)
-            if missing:
-                log.warning("twin: starting without %s (not alive after %.0f s)", ", ".join(missing),
-                            opts.start_timeout_s)
-        log.info("twin %s: %d slots from %s, clock %s", node.building, sim.total_slots, self.dates[0], opts.clock)
-        period = sim.params.slot_s / opts.speed if opts.clock == "realtime" else None
-        t_start = time.perf_counter()
-        self.t_start_epoch = time.time()
-        fallback = False
-        while not sim.done and not node.stop:
-            t0 = time.perf_counter()
-            index = sim.index
-            obs = sim.observe()
-            meas, t_pub = self.publish_slot(index, obs, fallback)
-            slot_end = t_start + (index + 1) * period if period else None
-            cmd, t_cmd = self.wait_command(index, t_pub, slot_end)
-            if cmd is not None:
-                sp = setpoints_from(cmd)
-                if fallback:
-                    log.info("twin %s: slot %d: commands are back, controller in charge", node.building, index)
-                fallback = False
-                lat = (t_cmd - t_pub) * 1e3
-                self.latency_ms.append(lat)
-                if cmd.act_ms is not None:
-                    self.transport_ms.append(max(lat - cmd.act_ms, 0.0))
-            else:
-                if not fallback:
-                    log.warning("twin %s: slot %d: no valid command in time (controller %s): local fallback",
-                                node.building, index, "alive" if node.alive("controller") else "gone")
-                fallback = True
-                lat = math.nan
-                local = observation_from(meas, self.filler)
-                sp = self.fallback_ctrl.safe_setpoints(local)
-                self.fallback_slots.append(index)
-            sim.step(sp, {"fallback": float(fallback), "command_latency_ms": lat})
-            node.extra_diagnostics.update(fallback_slots=len(self.fallback_slots), stale_commands=self.stale_commands,
-                                          slot=index, mode="fallback" if fallback else "controller")
-            self.pending_diagnostics = self.header(index)  # sent with the next measurement
-            self.loop_ms.append((time.perf_counter() - t0) * 1e3)
-            if slot_end is not None:
-                pause = slot_end - time.perf_counter()
-                if pause > 0:
-                    node.stop.wait(pause)
-            self.drain_commands()
-        elapsed = time.perf_counter() - t_start
+
+    def begin_slot(self) -> None:
+        """Publish the slot's forecast, measurement and truth; from now on its command is awaited."""
+        self.t0 = time.perf_counter()
+        self.index = self.sim.index
+        self.meas, self.t_pub = self.publish_slot(self.index, self.sim.observe(), self.fallback)
+        self.cmd = self.t_cmd = None
+
+    def deadline(self, slot_end: float | None) -> float:
+        """When this slot's command is given up: after ``timeout_s``, at the end of a realtime slot, and
+        after ``absent_wait_s`` while the controller's token is gone."""
+        d = self.t_pub + self.opts.timeout_s
+        if slot_end is not None:
+            d = min(d, slot_end)
+        if not self.node.alive("controller"):
+            d = min(d, self.t_pub + self.opts.absent_wait_s)
+        return d
+
+    def offer(self, item) -> bool:
+        """A payload on this building's command key: taken if it is a valid command of the slot and the
+        first one (True); anything else is counted (rejected, or ignored as stale)."""
+        msg = self.node.decode(item, "command")
+        if msg is None:
+            return False
+        if msg.slot != self.index or self.cmd is not None:
+            self.stale_commands += 1
+            self.node.counters.ignored["command"] += 1
+            return False
+        self.cmd, self.t_cmd = msg, item.t_wall
+        return True
+
+    def setpoints(self):
+        """The slot's setpoints -- the command's, or (none in time) the local fallback's -- and the extra
+        columns of its trajectory row."""
+        node, index = self.node, self.index
+        if self.cmd is not None:
+            sp = setpoints_from(self.cmd)
+            if self.fallback:
+                log.info("twin %s: slot %d: commands are back, controller in charge", node.building, index)
+            self.fallback = False
+            lat = (self.t_cmd - self.t_pub) * 1e3
+            self.latency_ms.append(lat)
+            if self.cmd.act_ms is not None:
+                self.transport_ms.append(max(lat - self.cmd.act_ms, 0.0))
+        else:
+            if not self.fallback:
+                log.warning("twin %s: slot %d: no valid command in time (controller %s): local fallback",
+                            node.building, index, "alive" if node.alive("controller") else "gone")
+            self.fallback = True
+            lat = math.nan
+            local = observation_from(self.meas, self.filler)
+            sp = self.fallback_ctrl.safe_setpoints(local)
+            self.fallback_slots.append(index)
+        return sp, {"fallback": float(self.fallback), "command_latency_ms": lat}
+
+    def end_slot(self) -> None:
+        """After the plant step: the slot's diagnostics (sent with the next measurement)."""
+        self.node.extra_diagnostics.update(fallback_slots=len(self.fallback_slots), stale_commands=self.stale_commands,
+                                           slot=self.index, mode="fallback" if self.fallback else "controller")
+        self.pending_diagnostics = self.header(self.index)
+        self.loop_ms.append((time.perf_counter() - self.t0) * 1e3)
+
+    def finish(self, elapsed: float) -> dict:
+        """The closing measurement (after the last slot), the summary, the last diagnostics."""
+        sim, node = self.sim, self.node
         if sim.done:
-            self.publish_slot(sim.index, None, fallback)
+            self.publish_slot(sim.index, None, self.fallback)
         summary = self.summary(elapsed)
         node.extra_diagnostics["summary"] = {k: summary[k] for k in ("kpis", "fallback_slots", "published")}
         node.publish_diagnostics(self.header(sim.index), done=True)
-        if opts.linger_s > 0:
-            node.stop.wait(opts.linger_s)
-        queryable.undeclare()
         return summary
 
     def summary(self, elapsed_s: float) -> dict:
@@ -342,15 +336,124 @@ class _Twin:
         return out
 
 
-def run_twin(opts: TwinOptions, *, site: str, building: str, listen=(), connect=(), mode: str | None = "peer",
-             zenoh_file: str | None = None, secure: str | None = None) -> dict:
-    """Run the twin node to the end of its days (or until SIGINT/SIGTERM); returns its summary."""
-    node = NodeBase("twin", site, building, list(listen), list(connect), mode, zenoh_file=zenoh_file, secure=secure)
-    twin = _Twin(opts, node)  # loads the scenario first: bad input fails before any session opens
-    node.stop.install()
-    with node:
-        summary = twin.run()
-    if opts.summary:
-        Path(opts.summary).parent.mkdir(parents=True, exist_ok=True)
-        Path(opts.summary).write_text(json.dumps(jsonable(summary)))
-    return summary
+def run_twins(twins: list[_Twin], inbox, stop, opts: TwinOptions) -> list[dict]:
+    """Run the buildings of a twin process lockstep, together, to the end of their days (or until ``stop``):
+    each slot every building publishes, then the commands are taken as they come (``inbox``: the one all
+    the buildings' command subscriptions feed) until each building has its command or its deadline has
+    passed (that building alone runs the slot on its fallback), then one batched plant step
+    (:func:`twin.sim.step_many`) moves them all on. Returns each building's summary."""
+    by_building = {t.node.building: t for t in twins}
+    for t in twins:
+        t.start()
+    first = twins[0]
+    if opts.wait_for:
+        missing = first.node.wait_for(opts.wait_for, opts.start_timeout_s, buildings=list(by_building))
+        if missing:
+            log.warning("twin: starting without %s (not alive after %.0f s)", ", ".join(missing),
+                        opts.start_timeout_s)
+    sim = first.sim
+    log.info("twin %s: %d slots from %s, clock %s", ",".join(by_building) if len(twins) <= 4 else
+             f"of {len(twins)} buildings", sim.total_slots, first.dates[0], opts.clock)
+    period = sim.params.slot_s / opts.speed if opts.clock == "realtime" else None
+    t_start = time.perf_counter()
+    for t in twins:
+        t.t_start_epoch = time.time()
+    while not sim.done and not stop:
+        for t in twins:
+            t.begin_slot()
+        slot_end = t_start + (sim.index + 1) * period if period else None
+        _take_commands(by_building, inbox, stop, slot_end)
+        steps = [t.setpoints() for t in twins]
+        step_many([t.sim for t in twins], [sp for sp, _ in steps], [extra for _, extra in steps])
+        for t in twins:
+            t.end_slot()
+        if slot_end is not None:
+            pause = slot_end - time.perf_counter()
+            if pause > 0:
+                stop.wait(pause)
+    elapsed = time.perf_counter() - t_start
+    _drain(by_building, inbox)
+    summaries = [t.finish(elapsed) for t in twins]
+    if opts.linger_s > 0:
+        stop.wait(opts.linger_s)
+    for t in twins:
+        t.queryable.undeclare()
+    return summaries
+
+
+def _route(by_building: dict[str, _Twin], item):
+    """The building a received payload is for (an unknown key or building: the first one, which counts it
+    as not its own)."""
+    info = parse_key(item.key)
+    t = by_building.get(info.building) if info is not None else None
+    return t if t is not None else next(iter(by_building.values()))
+
+
+def _take_commands(by_building: dict[str, _Twin], inbox, stop, slot_end: float | None) -> None:
+    """Take the slot's commands until every building has one or is past its deadline. The deadlines are
+    checked again when one passes and when the inbox wakes without a message (a token came or went)."""
+    waiting = dict(by_building)
+    limits = {b: t.deadline(slot_end) for b, t in waiting.items()}
+    while waiting and not stop:
+        now = time.perf_counter()
+        nxt = min(limits.values())
+        item = inbox.get(max(nxt - now, 0.0)) if now < nxt else None
+        if item is None:
+            now = time.perf_counter()
+            for b in list(waiting):
+                limits[b] = waiting[b].deadline(slot_end)
+                if now >= limits[b]:
+                    del waiting[b], limits[b]
+            continue
+        t = _route(by_building, item)
+        if t.offer(item) and t.node.building in waiting:
+            del waiting[t.node.building], limits[t.node.building]
+
+
+def _drain(by_building: dict[str, _Twin], inbox) -> None:
+    """Commands still in the inbox after the last slot: counted (stale)."""
+    while len(inbox):
+        item = inbox.get(0)
+        if item is not None:
+            _route(by_building, item).offer(item)
+
+
+def run_twin(opts: TwinOptions, *, site: str, building: str = "b1", listen=(), connect=(), mode: str | None = "peer",
+             zenoh_file: str | None = None, secure: str | None = None, buildings: list[str] | None = None):
+    """Run the twin node to the end of its days (or until SIGINT/SIGTERM); returns its summary. With
+    ``buildings`` (a list of ids) one process steps all of them (one session, one batched plant step a
+    slot; building i's sensors are seeded with ``opts.building_index + i``) and returns the summaries by
+    building; ``opts.summary`` and ``opts.trajectory`` then need ``{building}`` in their paths."""
+    from .fleet import FleetSession
+
+    ids = list(buildings or [building])
+    if len(ids) > 1:
+        for name, path in (("summary", opts.summary), ("trajectory", opts.trajectory)):
+            if path and "{building}" not in path:
+                raise ValueError(f"{name} {path!r}: a twin of {len(ids)} buildings writes one file each; put "
+                                 "{building} in the path")
+    fleet = FleetSession("twin", site, ids, list(listen), list(connect), mode, zenoh_file=zenoh_file, secure=secure,
+                         shared_inbox=True)
+    sc = opts.scenario if isinstance(opts.scenario, Scenario) else load_scenario(opts.scenario)
+    world = World(sc)
+    twins = []
+    for i, b in enumerate(ids):  # builds the plants first: bad input fails before any session opens
+        o = opts if not (opts.summary or opts.trajectory) else dataclasses.replace(
+            opts, summary=opts.summary and opts.summary.replace("{building}", b),
+            trajectory=opts.trajectory and opts.trajectory.replace("{building}", b))
+        twins.append(_Twin(o, fleet.nodes[b], scenario=sc, world=world, index=i))
+    fleet.stop.install()
+    with fleet:
+        for t in twins:
+            t.node.__enter__()
+        try:
+            summaries = run_twins(twins, fleet.inbox, fleet.stop, opts)
+        finally:
+            for t in twins:
+                t.node.__exit__(None, None, None)
+    for t, summary in zip(twins, summaries, strict=True):
+        if t.opts.summary:
+            Path(t.opts.summary).parent.mkdir(parents=True, exist_ok=True)
+            Path(t.opts.summary).write_text(json.dumps(jsonable(summary)))
+    out = dict(zip(ids, summaries, strict=True))
+    return out if buildings else out[building]

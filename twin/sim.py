@@ -16,12 +16,12 @@ import numpy as np
 from .forecast import Forecast, Forecaster
 from .interface import Observation, Setpoints
 from .moisture import relative_humidity
-from .plant import Command, PlantState, SlotResult, step_slot
+from .plant import Command, PlantState, SlotInputs, SlotResult, step_slot
 from .scenario import Scenario
 from .trajectory import Trajectory, TrajectoryRecorder
 from .world import World
 
-__all__ = ["Simulator", "simulate", "run_dates", "observation_of"]
+__all__ = ["Simulator", "simulate", "step_many", "run_dates", "observation_of"]
 
 
 def run_dates(scenario: Scenario, days: int | None = None, dates: Sequence[dt.date] | None = None,
@@ -127,41 +127,37 @@ class Simulator:
 
     def step(self, setpoints: Setpoints, extra: dict | None = None) -> SlotResult:
         """Apply ``setpoints`` for the current slot, record the row, and move on."""
-        if self.done:
-            raise RuntimeError("the run is over: no slot left to step")
+        return step_many([self], [setpoints], [extra])[0]
+
+    def _record(self, b: int, start: PlantState, cmd: Command, inputs: SlotInputs, res: SlotResult,
+                extra: dict | None) -> None:
+        """Record the row of the slot just stepped, from row ``b`` of a batched step, and move on."""
         date, k = self.date, self.slot
-        cmd = Command(np.asarray(setpoints.flow_kg_s, float)[None, :], np.array([setpoints.battery_kw]),
-                      np.array([setpoints.dg_kw]))
-        inputs = self.world.slot_inputs([date], [k])
-        start = self.state
-        self.state, res = step_slot(self.params, start, cmd, inputs)
-        self.last = res
         day = self.world.day(date)
         row = {
             "date": date.isoformat(), "slot": k, "index": self.index,
             "time_h": self.index * self.params.slot_s / 3600.0,
-            "outdoor_c": float(inputs.outdoor_c[0].mean()),
-            "outdoor_humidity_kg_kg": float(inputs.outdoor_humidity_kg_kg[0].mean()),
-            "ventilation_need_kg_s": float(inputs.ventilation_kg_s[0].mean()),
+            "outdoor_c": float(inputs.outdoor_c[b].mean()),
+            "outdoor_humidity_kg_kg": float(inputs.outdoor_humidity_kg_kg[b].mean()),
+            "ventilation_need_kg_s": float(inputs.ventilation_kg_s[b].mean()),
             "ghi_w_m2": float(day.ghi_w_m2[k * self.params.substeps:(k + 1) * self.params.substeps].mean()),
             "comfort_lower_c": float(day.comfort_lower_c[k]), "comfort_upper_c": float(day.comfort_upper_c[k]),
             "occupied": bool(day.occupied[k]),
-            "zone_temperature_start_c": start.zone_temperature_c[0],
-            "soc_start": float(start.soc[0]),
-            "flow_command_kg_s": cmd.flow_kg_s[0],
-            "gains_kw": inputs.gains_kw[0].mean(axis=0),
+            "zone_temperature_start_c": start.zone_temperature_c[b],
+            "soc_start": float(start.soc[b]),
+            "flow_command_kg_s": cmd.flow_kg_s[b],
+            "gains_kw": inputs.gains_kw[b].mean(axis=0),
         }
         for name, val in res.as_dict().items():
-            row[name] = val[0]
+            row[name] = val[b]
         mo = self.params.moisture
         row["zone_relative_humidity"] = (np.full(self.params.n_zones, np.nan) if mo is None else
-                                         relative_humidity(res.zone_temperature_c[0], res.zone_humidity_kg_kg[0],
+                                         relative_humidity(res.zone_temperature_c[b], res.zone_humidity_kg_kg[b],
                                                            mo.pressure_pa))
         for name, val in (extra or {}).items():
             row[name] = val
         self.recorder.append(row)
         self.index += 1
-        return res
 
     @property
     def last_row(self) -> dict | None:
@@ -170,6 +166,55 @@ class Simulator:
 
     def trajectory(self) -> Trajectory:
         return self.recorder.build()
+
+
+def _rows(x, b: int):
+    """Row ``b`` of a batched array (kept 2-D: a batch of one), or None."""
+    return None if x is None else x[b:b + 1]
+
+
+def step_many(sims: Sequence[Simulator], setpoints: Sequence[Setpoints],
+              extras: Sequence[dict | None] | None = None) -> list[SlotResult]:
+    """Step several buildings' simulators over their current slot in one batched plant step
+    (:func:`twin.plant.step_slot` is vectorised over buildings), record each one's row and move each on.
+
+    The simulators must share one :class:`World` and one plant model and stand at the same slot (a fleet
+    twin's buildings); ``Simulator.step`` is this with one building. Returns each building's result (a
+    batch of one)."""
+    if not sims:
+        return []
+    first = sims[0]
+    if len(setpoints) != len(sims) or (extras is not None and len(extras) != len(sims)):
+        raise ValueError(f"step_many: {len(sims)} simulators, {len(setpoints)} setpoints"
+                         + ("" if extras is None else f", {len(extras)} extras"))
+    for s in sims:
+        if s.done:
+            raise RuntimeError("the run is over: no slot left to step")
+        if s.world is not first.world or s.params is not first.params or s.index != first.index or \
+                s.dates != first.dates:
+            raise ValueError("step_many: the simulators must share one world, one plant model and stand at the "
+                             "same slot of the same dates")
+    date, k = first.date, first.slot
+    n = len(sims)
+    cmd = Command(np.stack([np.asarray(sp.flow_kg_s, float).reshape(-1) for sp in setpoints]),
+                  np.array([float(sp.battery_kw) for sp in setpoints]), np.array([float(sp.dg_kw) for sp in setpoints]))
+    inputs = first.world.slot_inputs([date] * n, [k] * n)
+    states = [s.state for s in sims]
+    humid = [st.zone_humidity_kg_kg for st in states]
+    start = PlantState(np.concatenate([st.zone_temperature_c for st in states]),
+                       np.concatenate([st.soc for st in states]), np.concatenate([st.dg_power_kw for st in states]),
+                       None if any(h is None for h in humid) else np.concatenate(humid))
+    state, res = step_slot(first.params, start, cmd, inputs)
+    out = []
+    for b, s in enumerate(sims):
+        s.state = PlantState(state.zone_temperature_c[b:b + 1].copy(), state.soc[b:b + 1].copy(),
+                             state.dg_power_kw[b:b + 1].copy(), _rows(state.zone_humidity_kg_kg, b))
+        if s.state.zone_humidity_kg_kg is not None:
+            s.state.zone_humidity_kg_kg = s.state.zone_humidity_kg_kg.copy()
+        s.last = SlotResult(**{name: val[b:b + 1] for name, val in res.as_dict().items()})
+        s._record(b, start, cmd, inputs, res, None if extras is None else extras[b])
+        out.append(s.last)
+    return out
 
 
 def simulate(scenario: Scenario, controller, *, dates: Sequence[dt.date] | None = None, days: int | None = None,
