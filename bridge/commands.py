@@ -93,7 +93,8 @@ def cmd_run(args) -> int:
 
     opts = RunOptions(scenario=args.scenario, controller=args.controller, options=_controller_options(args),
                       days=args.days, seed=args.seed, record=args.record, no_record=args.no_record,
-                      estimator=args.estimator, buildings=args.buildings, site=args.site, listen=args.listen,
+                      estimator=args.estimator, buildings=args.buildings, procs=args.procs, site=args.site,
+                      listen=args.listen,
                       connect=args.connect, mode=args.mode or "peer", zenoh_file=args.zenoh_file, secure=args.secure,
                       router=args.router, codec=args.codec, clock=args.clock, speed=args.speed,
                       timeout_s=args.timeout, sensor_noise=not args.no_sensor_noise,
@@ -225,7 +226,10 @@ def add_subcommands(sub, add_controller_args) -> None:
     s.add_argument("--serve", action="store_true", help="the recorder also serves a live viewer stream")
     s.add_argument("--estimator", choices=ESTIMATOR_CHOICES, default="kalman",
                    help=f"{estimator_help()}; none: the controller acts on the raw measurement")
-    s.add_argument("--buildings", type=int, default=1, help="number of buildings (twins) under the site")
+    s.add_argument("--buildings", type=int, default=1, help="number of buildings under the site")
+    s.add_argument("--procs", type=int,
+                   help="processes per role (twin, estimator, controller), each serving a share of the buildings "
+                        "(default: one of each for the whole site; one per building in secure mode)")
     s.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
     s.add_argument("--speed", type=float, default=1.0)
     s.add_argument("--timeout", type=float, default=30.0, help="twin's longest wait for a command [s]")

@@ -36,6 +36,7 @@ from pathlib import Path
 
 from controllers.registry import OPTIONS, estimator_names
 
+from .fleet import MAX_BUILDINGS
 from .keys import parse_key
 from .messages import Diagnostics, MessageError, decode
 from .session import DEFAULT_SITE, loopback_endpoint, zenoh_config
@@ -64,6 +65,10 @@ class RunOptions:
     no_record: bool = False
     estimator: str = "kalman"
     buildings: int = 1
+    procs: int | None = None
+    """Processes per role (twin, estimator, controller), each serving a share of the buildings; None: one of
+    each for the whole site (in secure mode, where a process holds one building's certificate: one per
+    building)."""
     site: str = DEFAULT_SITE
     listen: list[str] = field(default_factory=list)
     connect: list[str] = field(default_factory=list)
@@ -94,8 +99,13 @@ class RunOptions:
     def __post_init__(self) -> None:
         if self.estimator not in ESTIMATOR_CHOICES:
             raise ValueError(f"estimator must be one of {ESTIMATOR_CHOICES}, got {self.estimator!r}")
-        if not 1 <= self.buildings <= 50:
-            raise ValueError(f"buildings must be in 1..50, got {self.buildings}")
+        if not 1 <= self.buildings <= MAX_BUILDINGS:
+            raise ValueError(f"buildings must be in 1..{MAX_BUILDINGS}, got {self.buildings}")
+        if self.procs is not None and not 1 <= self.procs <= self.buildings:
+            raise ValueError(f"procs must be in 1..{self.buildings} (the buildings), got {self.procs}")
+        if self.secure and self.procs not in (None, self.buildings):
+            raise ValueError(f"secure mode runs a process per building (each holds its building's certificate): "
+                             f"drop --procs {self.procs} or make it {self.buildings}")
         if self.days < 1:
             raise ValueError(f"days must be >= 1, got {self.days}")
         if self.mode not in ("peer", "client"):
@@ -278,10 +288,26 @@ class Mesh:
         return _zenoh_argv(listen, connect, self.mode, site, building, self.codec, self.zenoh_file, self.secure)
 
 
+def split_buildings(buildings: list[str], procs: int) -> list[list[str]]:
+    """``buildings`` in ``procs`` consecutive groups of (nearly) equal size: the share of each process."""
+    n, k = len(buildings), max(1, min(procs, len(buildings)))
+    cuts = [round(i * n / k) for i in range(k + 1)]
+    return [buildings[cuts[i]:cuts[i + 1]] for i in range(k)]
+
+
+def _group_argv(group: list[str]) -> tuple[str, list[str]]:
+    """(name of the process, its building options): ``--building b`` for one, ``--buildings b1,...`` for more."""
+    if len(group) == 1:
+        return group[0], ["--building", group[0]]
+    name = group[0] if len(group) == 1 else f"{group[0]}-{group[-1]}"
+    return name, ["--buildings", ",".join(group)]
+
+
 def start_helpers(mesh: Mesh, *, site: str, buildings: list[str], record: Path | None, serve: bool, estimator: str,
                   controller: str | None, seed: int, ctrl_argv: list[str], scenario: str | None, log_dir: Path,
-                  verbose: bool) -> list[Proc]:
-    """Recorder, then an estimator (unless ``none``) and a controller per building (unless None)."""
+                  verbose: bool, groups: list[list[str]] | None = None) -> list[Proc]:
+    """Recorder, then an estimator (unless ``none``) and a controller (unless None) per group of buildings
+    (``groups``; default: a group per building)."""
     procs = []
     scen = ["--scenario", scenario] if scenario else []
     if record is not None:
@@ -289,18 +315,19 @@ def start_helpers(mesh: Mesh, *, site: str, buildings: list[str], record: Path |
         argv = ["record", "--out", str(record)] + (["--serve"] if serve else [])
         zargs = mesh.argv(ls, cn, site, None)
         procs.append(Proc("recorder", None, argv + zargs, log_dir, verbose))
-    for b in buildings:
+    for group in groups or [[b] for b in buildings]:
+        name, bargs = _group_argv(group)
         if estimator != "none":
             ls, cn = mesh.endpoints()
             argv = ["estimate", "--estimator", estimator] + scen
-            zargs = mesh.argv(ls, cn, site, b)
-            procs.append(Proc("estimator", b, argv + zargs, log_dir, verbose))
+            zargs = mesh.argv(ls, cn, site, None) + bargs
+            procs.append(Proc("estimator", name, argv + zargs, log_dir, verbose))
         if controller is not None:
             ls, cn = mesh.endpoints()
             argv = ["control", "--controller", controller, "--seed", str(seed),
                     "--source", "measurement" if estimator == "none" else "estimate"] + ctrl_argv + scen
-            zargs = mesh.argv(ls, cn, site, b)
-            procs.append(Proc("controller", b, argv + zargs, log_dir, verbose))
+            zargs = mesh.argv(ls, cn, site, None) + bargs
+            procs.append(Proc("controller", name, argv + zargs, log_dir, verbose))
     return procs
 
 
@@ -376,6 +403,7 @@ def run(opts: RunOptions) -> dict:
     controller, horizon, note = resolve_controller(opts.controller, dict(opts.options), sc.params)
     ctrl_argv = _controller_argv(opts.options)
     buildings = [f"b{i + 1}" for i in range(opts.buildings)]
+    groups = split_buildings(buildings, opts.procs or (len(buildings) if opts.secure else 1))
     record = None
     if not opts.no_record:
         from .recorder import default_recording_path
@@ -415,35 +443,44 @@ def run(opts: RunOptions) -> dict:
         watcher = _Watcher(session, opts.site, len(dates) * sc.params.slots_per_day * len(buildings), opts.progress)
         helpers = start_helpers(mesh, site=opts.site, buildings=buildings, record=record, serve=opts.serve,
                                 estimator=opts.estimator, controller=controller, seed=opts.seed,
-                                ctrl_argv=ctrl_argv, scenario=None, log_dir=log_dir, verbose=opts.verbose)
+                                ctrl_argv=ctrl_argv, scenario=None, log_dir=log_dir, verbose=opts.verbose,
+                                groups=groups)
         procs.extend(helpers)
         twins: dict[str, Proc] = {}
         wait_for = ["controller"] + (["estimator"] if opts.estimator != "none" else []) + \
             (["recorder"] if record is not None else [])
-        for i, b in enumerate(buildings):
+        first_index = 0
+        for group in groups:
+            name, bargs = _group_argv(group)
             ls, cn = mesh.endpoints()
             argv = ["twin", "--scenario", opts.scenario, "--days", str(opts.days), "--seed", str(opts.seed),
                     "--clock", opts.clock, "--speed", str(opts.speed), "--timeout", str(opts.timeout_s),
                     "--absent-wait", str(opts.absent_wait_s), "--horizon-slots", str(horizon),
-                    "--building-index", str(i), "--wait-for", ",".join(wait_for),
-                    "--start-timeout", str(opts.start_timeout_s), "--summary", str(log_dir / f"summary-{b}.json")]
+                    "--building-index", str(first_index), "--wait-for", ",".join(wait_for),
+                    "--start-timeout", str(opts.start_timeout_s),
+                    "--summary", str(log_dir / f"summary-{'{building}' if len(group) > 1 else name}.json")]
             if not opts.sensor_noise:
                 argv.append("--no-sensor-noise")
             if opts.forecast_error:
                 argv += ["--forecast-error", opts.forecast_error]
-            zargs = mesh.argv(ls, cn, opts.site, b)
-            twins[b] = Proc("twin", b, argv + zargs, log_dir, opts.verbose)
-            procs.append(twins[b])
+            zargs = mesh.argv(ls, cn, opts.site, None) + bargs
+            proc = Proc("twin", name, argv + zargs, log_dir, opts.verbose)
+            procs.append(proc)
+            for b in group:
+                twins[b] = proc
+            first_index += len(group)
         log.info("run: %d processes, logs in %s", len(procs), log_dir)
 
         # the twins run to the end by themselves; a helper that dies before they start is fatal
         reported: set[str] = set()
-        while any(p.poll() is None for p in twins.values()):
-            watch_startup(helpers, list(twins.values()), lambda: bool(watcher.done_slots), reported)
+        twin_procs = list(dict.fromkeys(twins.values()))
+        while any(p.poll() is None for p in twin_procs):
+            watch_startup(helpers, twin_procs, lambda: bool(watcher.done_slots), reported)
             time.sleep(0.05)
-        twin_rc = {b: p.wait(5) for b, p in twins.items()}
+        proc_rc = {p.name: p.wait(5) for p in twin_procs}
+        twin_rc = {b: proc_rc[p.name] for b, p in twins.items()}
         rcs = stop_helpers(helpers)
-        rcs.update({f"twin-{b}": rc for b, rc in twin_rc.items()})
+        rcs.update(proc_rc)
         if opts.router:
             rcs.update(stop_processes([router]))
         result["exit_codes"] = rcs
@@ -458,6 +495,7 @@ def run(opts: RunOptions) -> dict:
             if not opts.keep_samples:
                 s.pop("latency_samples_ms", None)
                 s.pop("transport_samples_ms", None)
+                s.pop("slot_wall_samples_ms", None)
             result["buildings"][b] = s
             complete &= bool(s.get("complete"))
         result["complete"] = complete

@@ -358,7 +358,9 @@ def run_twins(twins: list[_Twin], inbox, stop, opts: TwinOptions) -> list[dict]:
     t_start = time.perf_counter()
     for t in twins:
         t.t_start_epoch = time.time()
+    slot_ms: list[float] = []  # wall time of each slot, all the buildings together
     while not sim.done and not stop:
+        t_slot = time.perf_counter()
         for t in twins:
             t.begin_slot()
         slot_end = t_start + (sim.index + 1) * period if period else None
@@ -367,6 +369,7 @@ def run_twins(twins: list[_Twin], inbox, stop, opts: TwinOptions) -> list[dict]:
         step_many([t.sim for t in twins], [sp for sp, _ in steps], [extra for _, extra in steps])
         for t in twins:
             t.end_slot()
+        slot_ms.append((time.perf_counter() - t_slot) * 1e3)
         if slot_end is not None:
             pause = slot_end - time.perf_counter()
             if pause > 0:
@@ -374,11 +377,19 @@ def run_twins(twins: list[_Twin], inbox, stop, opts: TwinOptions) -> list[dict]:
     elapsed = time.perf_counter() - t_start
     _drain(by_building, inbox)
     summaries = [t.finish(elapsed) for t in twins]
+    for s in summaries:
+        s["buildings_in_process"] = len(twins)
+        s["slot_wall_ms"] = {"p50": _pct(slot_ms, 50), "p95": _pct(slot_ms, 95), "max": max(slot_ms, default=None)}
+        s["slot_wall_samples_ms"] = slot_ms
     if opts.linger_s > 0:
         stop.wait(opts.linger_s)
     for t in twins:
         t.queryable.undeclare()
     return summaries
+
+
+def _pct(xs, q):
+    return float(np.percentile(xs, q)) if xs else None
 
 
 def _route(by_building: dict[str, _Twin], item):

@@ -75,7 +75,8 @@ from twin.scenario import Scenario
 from .base import Controller, controller_model
 from .rule import RuleBasedController
 
-__all__ = ["IntegratedMpc", "HvacEmpc", "PricedHvacEmpc", "Oracle", "QpResult", "predict_zones", "blocking"]
+__all__ = ["IntegratedMpc", "HvacEmpc", "PricedHvacEmpc", "Oracle", "QpResult", "predict_zones", "blocking",
+           "QP_SOLVERS", "SOLVERS"]
 
 log = logging.getLogger(__name__)
 
@@ -85,6 +86,23 @@ _PAST_THE_RUN = 0.1
 COLD_START_ITERATIONS = 8
 #: a relaxed running indicator further than this from 0 and 1 is fractional (the first one is branched on)
 _BINARY_TOL = 1e-6
+
+#: The QP solvers (CasADi conic plugins) the fast MPC can be built with, and their options; ``ipopt`` solves
+#: the exact problem instead. PIQP is the default; ``benchmarks/bench_mpc.py`` measures the others (time and
+#: closed-loop cost against IPOPT) on the same days. ``hpipm`` and ``fatrop`` need the QP in stage order
+#: ([x0 u0 x1 u1 ...], with only the dynamics coupling stages); this problem's layout (variables by kind,
+#: airflow bounds and a smoothing cost spanning two intervals) is not, and building them says so.
+QP_SOLVERS: dict[str, dict] = {
+    "piqp": {"piqp": {"eps_abs": 1e-7, "eps_rel": 1e-8, "verbose": False, "max_iter": 1000}},
+    "osqp": {"osqp": {"eps_abs": 1e-7, "eps_rel": 1e-7, "verbose": False, "max_iter": 20000, "polish": True}},
+    "proxqp": {"proxqp": {"eps_abs": 1e-7, "max_iter": 1000, "verbose": False}},
+    "qpoases": {"printLevel": "none", "sparse": True},
+    "daqp": {},
+    "hpipm": {},
+    "fatrop": {"structure_detection": "auto"},
+}
+#: every solver the MPC family takes (``solver=``)
+SOLVERS = (*QP_SOLVERS, "ipopt")
 
 
 def predict_zones(params: PlantParams, t0, cooling_kw, outdoor_c, gains_kw, disturbance_kw=None) -> np.ndarray:
@@ -308,9 +326,12 @@ class _Problem:
                           "mu_strategy": "adaptive", "linear_solver": "mumps", "sb": "yes"},
                 "print_time": False, "error_on_fail": False})
         else:
-            self.solver_fn = ca.qpsol("mpc", "piqp", prob, {
-                "error_on_fail": False, "print_time": False,
-                "piqp": {"eps_abs": 1e-7, "eps_rel": 1e-8, "verbose": False, "max_iter": 1000}})
+            try:
+                self.solver_fn = ca.qpsol("mpc", solver, prob, {"error_on_fail": False, "print_time": False,
+                                                                **QP_SOLVERS[solver]})
+            except RuntimeError as e:  # a plugin that cannot take the problem (hpipm, fatrop: see QP_SOLVERS)
+                reason = str(e).strip().splitlines()[-1][:300]
+                raise ValueError(f"mpc: solver {solver!r} cannot solve this problem: {reason}") from None
         self._g_fn = ca.Function("g", [x, pvec], [self.g, cost])
         self.x_prev: np.ndarray | None = None
 
@@ -570,8 +591,8 @@ class _MpcBase(Controller):
         if horizon is not None and horizon < 2:
             raise ValueError(f"{self.name}: horizon must be >= 2 slots, got {horizon}")
         super().__init__(horizon)
-        if solver not in ("piqp", "ipopt"):
-            raise ValueError(f"{self.name}: solver must be 'piqp' or 'ipopt', got {solver!r}")
+        if solver not in SOLVERS:
+            raise ValueError(f"{self.name}: solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
         self.solver = solver
         self.scp_max_iter = scp_max_iter
         self.scp_tol = scp_tol

@@ -58,6 +58,8 @@ OPTIONS: dict[str, Option] = {
     "w_e": Option("w-e", float, "eMPC energy weight w_E in [0, 1]"),
     "w_c": Option("w-c", float, "eMPC comfort weight w_c in [0, 1]"),
     "checkpoint": Option("checkpoint", str, "learning controller checkpoint folder (default: the shipped one)"),
+    "solver": Option("solver", str, "MPC solver: piqp (default), osqp, proxqp, qpoases, daqp, hpipm, fatrop "
+                                    "(QP plugins of CasADi) or ipopt (the exact problem)"),
 }
 
 
@@ -85,8 +87,8 @@ class Entry:
         return getattr(importlib.import_module(module), attr)
 
 
-_MPC = ("horizon",)
-_EMPC = ("horizon", "w_e", "w_c")
+_MPC = ("horizon", "solver")
+_EMPC = ("horizon", "w_e", "w_c", "solver")
 
 CONTROLLERS: dict[str, Entry] = {e.name: e for e in (
     Entry("rule", "controllers.rule:RuleBasedController", "rule-based baseline: thermostat, price-driven battery"),
