@@ -158,3 +158,24 @@ def test_a_building_whose_controller_dies_runs_on_its_fallback_alone(tmp_path, s
         assert s[b]["fallback_slots"] == [], (b, s[b]["fallback_slots"])
         assert_kpis_equal(s[b]["kpis"], simulated)
     assert s["b3"]["kpis"]["cost_rs"] != pytest.approx(simulated["cost_rs"], rel=1e-6)
+
+
+def test_building_i_of_a_fleet_twin_reads_its_sensors_as_a_twin_of_building_index_i(summer):
+    import dataclasses
+
+    from bridge.twin_node import TwinOptions, _Twin
+    from twin.scenario import SensorSpec
+
+    noisy = dataclasses.replace(summer, sensors=SensorSpec(temperature_noise_c=0.3, seed=13))
+
+    class _Node:  # what building the twin's messages needs from its node
+        site, building, n_zones = "kolkata", "b3", None
+
+    def readings(twin):
+        return [twin.measurement(k, twin.sim.observe(), False).zone_temperature_c for k in range(3)]
+
+    in_fleet = _Twin(TwinOptions(scenario=noisy, building_index=4), _Node(), index=2)
+    alone = _Twin(TwinOptions(scenario=noisy, building_index=6), _Node())
+    first = _Twin(TwinOptions(scenario=noisy, building_index=4), _Node(), index=0)
+    assert readings(in_fleet) == readings(alone)
+    assert readings(in_fleet) != readings(first)  # the seed differs by building: the noise does
