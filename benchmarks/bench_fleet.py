@@ -52,6 +52,19 @@ def _children() -> dict[int, int]:
     return out
 
 
+def _role(pid: int) -> str:
+    """The cotwin subcommand a process runs (twin, control, ...), or ``launcher`` for this one."""
+    if pid == os.getpid():
+        return "launcher"
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            argv = [a.decode(errors="replace") for a in f.read().split(b"\0") if a]
+    except OSError:
+        return "?"
+    words = [a for a in argv[argv.index("bridge.cli") + 1:] if not a.startswith("-")] if "bridge.cli" in argv else []
+    return words[0] if words else (argv[0] if argv else "?")
+
+
 def _rss_kb(pid: int) -> int:
     try:
         with open(f"/proc/{pid}/statm") as f:
@@ -67,6 +80,8 @@ class MemorySampler:
         self.period_s = period_s
         self.peak_kb = 0
         self.peak_procs = 0
+        self.by_role: dict[str, int] = {}
+        """Largest RSS seen of each kind of process (the sum over processes of that kind). [kB]"""
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, daemon=True)
 
@@ -80,7 +95,15 @@ class MemorySampler:
                 kids = [c for c, pp in parents.items() if pp == p and c not in family]
                 family.update(kids)
                 frontier.extend(kids)
-            total = sum(_rss_kb(p) for p in family)
+            rss = {p: _rss_kb(p) for p in family}
+            total = sum(rss.values())
+            roles: dict[str, int] = {}
+            for p, kb in rss.items():
+                if kb:
+                    r = _role(p)
+                    roles[r] = roles.get(r, 0) + kb
+            for r, kb in roles.items():
+                self.by_role[r] = max(self.by_role.get(r, 0), kb)
             if total > self.peak_kb:
                 self.peak_kb, self.peak_procs = total, len(family)
             self._stop.wait(self.period_s)
@@ -114,7 +137,9 @@ def bench(buildings: int, controller: str, options: dict, record: bool, estimato
             "complete": bool(r.get("complete")), "processes": len(r.get("exit_codes", {})),
             "startup_s": r["timing"]["startup_s"], "loop_s": r["timing"]["loop_s"], "total_s": wall,
             "slot_median_ms": slot.get("p50"), "slot_p95_ms": slot.get("p95"),
-            "peak_rss_mb": mem.peak_kb / 1024.0, "fallback_slots": sum(len(s["fallback_slots"]) for s in blds),
+            "peak_rss_mb": mem.peak_kb / 1024.0,
+            "peak_rss_by_process_mb": {k: round(v / 1024.0) for k, v in sorted(mem.by_role.items())},
+            "fallback_slots": sum(len(s["fallback_slots"]) for s in blds),
             "cost_rs_mean": sum(s["kpis"]["cost_rs"] for s in blds) / max(len(blds), 1)}
 
 
@@ -153,6 +178,9 @@ def main() -> None:
         print(f"one lockstep day (48 slots) of kolkata-summer through a cotwin router, estimator {args.estimator}, "
               f"{'no recorder' if args.no_record else 'recorder on'}, {os.cpu_count()} cores (shared)")
         print(format_table(rows))
+        for r in rows:
+            print(f"peak RSS by process, {r['buildings']} {r['controller']}: "
+                  + ", ".join(f"{k} {v} MB" for k, v in r["peak_rss_by_process_mb"].items()))
         print("procs: processes started (router, twin, estimator, controller, recorder); slot: the twin's wall time "
               "per slot for all buildings; peak RSS: summed over the launcher and every process it started")
     out = {}

@@ -12,7 +12,6 @@ import sys
 
 from controllers.evaluate import default_compare, format_paper_table, plot_front, public_result, run_compare, run_front
 from controllers.registry import controller_help, trainable_names
-from controllers.runs import run_train
 
 __all__ = ["add_subcommands", "cmd_train", "cmd_compare"]
 
@@ -27,6 +26,8 @@ def cmd_train(args) -> int:
     over = {"num_envs": args.num_envs, "task_layout": args.layout, "task_features": args.features,
             "task_reward": args.reward, "task_comfort_weight_rs_per_kh": args.comfort_weight,
             "validation": False if args.no_validation else None}
+    from controllers.runs import run_train  # torch: imported by the training command only, not by every process
+
     s = run_train(args.agent, args.scenario, args.episodes, args.seed, args.out, args.preset, args.algo,
                   progress=not args.json, test_days=args.test_days, **over)
     pub = _summary_public(s)
