@@ -111,7 +111,7 @@ def main() -> None:
         print(f"integrated MPC, scenario {args.scenario}, {args.days} test day(s) "
               f"({args.days * 48} closed-loop slots per row)")
         hdr = (f"{'H':>3} {'solver':>7} {'step med':>9} {'step p95':>9} {'solve med':>10} {'solve p95':>10} "
-               f"{'solves':>6} {'cost Rs':>9} {'tdis Kh':>8} {'vs IPOPT':>9}")
+               f"{'solves':>6} {'cost Rs':>9} {'tdis Kh':>8} {'vs IPOPT':>9} {'fallbacks':>9}")
         print(hdr)
         print("-" * len(hdr))
         for r in rows:
@@ -121,7 +121,7 @@ def main() -> None:
             vs = f"{r['cost_vs_ipopt_pct']:+.2f} %" if "cost_vs_ipopt_pct" in r else ""
             print(f"{r['horizon']:>3} {r['solver']:>7} {r['act_median_ms']:>7.1f}ms {r['act_p95_ms']:>7.1f}ms "
                   f"{r['solve_median_ms']:>8.1f}ms {r['solve_p95_ms']:>8.1f}ms {r['solves_mean']:>6.2f} "
-                  f"{r['cost_rs']:>9.2f} {r['tdis_kh']:>8.3f} {vs:>9}")
+                  f"{r['cost_rs']:>9.2f} {r['tdis_kh']:>8.3f} {vs:>9} {r['fallbacks']:>9}")
         print("step = the controller's whole act() (all SCP iterations, solver calls, result checks); solve = the sum "
               "of every solver call of the step; solves = solver calls per step; rti/scp3: PIQP; "
               "aim at H = 48: median <= 2 ms, p95 <= 5 ms, cost within 0.5 % of IPOPT")
@@ -146,6 +146,7 @@ def main() -> None:
         out[f"{tag}_solves_per_step"] = r["solves_mean"]
         out[f"{tag}_cost_rs"] = r["cost_rs"]
         out[f"{tag}_tdis_kh"] = r["tdis_kh"]
+        out[f"{tag}_fallback_slots"] = r["fallbacks"]
         if "cost_vs_ipopt_pct" in r:
             out[f"{tag}_cost_vs_ipopt_pct"] = r["cost_vs_ipopt_pct"]
     out["days"] = args.days
