@@ -109,13 +109,29 @@ def scenario_from_config(cfg: ConfigMsg) -> Scenario:
     return scenario_from_dict(cfg.tables, name=cfg.scenario, source=cfg.scenario_source, building_files="none")
 
 
+class SharedForecaster:
+    """One forecaster for the buildings of a fleet twin that share a world: a forecast depends on the date,
+    slot and horizon only (its errors are seeded by them), so each slot's is computed once for all."""
+
+    def __init__(self, forecaster: Forecaster):
+        self.forecaster = forecaster
+        self._key = None
+        self._last = None
+
+    def forecast(self, date, slot: int, horizon: int):
+        key = (date, int(slot), int(horizon))
+        if key != self._key:
+            self._key, self._last = key, self.forecaster.forecast(date, slot, horizon)
+        return self._last
+
+
 class _Twin:
     """One building of a twin process: its plant, sensors, fallback and the messages it sends and takes.
     ``world`` (with ``scenario``): shared by a fleet's buildings; ``index``: the building's place in the fleet
     (added to ``opts.building_index`` for its sensor seed)."""
 
     def __init__(self, opts: TwinOptions, node: NodeBase, *, scenario: Scenario | None = None,
-                 world: World | None = None, index: int = 0):
+                 world: World | None = None, index: int = 0, forecaster: SharedForecaster | None = None):
         self.opts = opts
         self.node = node
         sc = scenario or (opts.scenario if isinstance(opts.scenario, Scenario) else load_scenario(opts.scenario))
@@ -123,7 +139,7 @@ class _Twin:
         self.dates = run_dates(sc, opts.days)
         world = world or World(sc)
         self.sim = Simulator(sc, self.dates, world=world,
-                             forecaster=Forecaster(world, error=opts.forecast_error, seed=None),
+                             forecaster=forecaster or Forecaster(world, error=opts.forecast_error, seed=None),
                              meta=dict(controller="zenoh", seed=opts.seed, building=node.building))
         self.horizon = opts.horizon or sc.params.slots_per_day
         self.sensors = SensorModel(sc.sensors, sc.n_zones, opts.building_index + index, opts.sensor_noise)
@@ -447,12 +463,13 @@ def run_twin(opts: TwinOptions, *, site: str, building: str = "b1", listen=(), c
                          shared_inbox=True)
     sc = opts.scenario if isinstance(opts.scenario, Scenario) else load_scenario(opts.scenario)
     world = World(sc)
+    forecaster = SharedForecaster(Forecaster(world, error=opts.forecast_error, seed=None))
     twins = []
     for i, b in enumerate(ids):  # builds the plants first: bad input fails before any session opens
         o = opts if not (opts.summary or opts.trajectory) else dataclasses.replace(
             opts, summary=opts.summary and opts.summary.replace("{building}", b),
             trajectory=opts.trajectory and opts.trajectory.replace("{building}", b))
-        twins.append(_Twin(o, fleet.nodes[b], scenario=sc, world=world, index=i))
+        twins.append(_Twin(o, fleet.nodes[b], scenario=sc, world=world, index=i, forecaster=forecaster))
     fleet.stop.install()
     with fleet:
         for t in twins:
