@@ -117,7 +117,7 @@ class MemorySampler:
         self._thread.join(5)
 
 
-def bench(buildings: int, controller: str, options: dict, record: bool, estimator: str) -> dict:
+def bench(buildings: int, controller: str, options: dict, record: bool, estimator: str, codec: str = "json") -> dict:
     import tempfile
 
     from bridge.launcher import RunOptions, run
@@ -126,7 +126,7 @@ def bench(buildings: int, controller: str, options: dict, record: bool, estimato
         opts = RunOptions(scenario="kolkata-summer", controller=controller, options=dict(options), days=1,
                           buildings=buildings, estimator=estimator, router=True, no_record=not record,
                           record=str(Path(tmp) / "fleet.rrd") if record else None, keep_samples=True,
-                          timeout_s=120.0, start_timeout_s=600.0, verbose=False)
+                          timeout_s=120.0, start_timeout_s=600.0, verbose=False, codec=codec)
         t0 = time.time()
         with MemorySampler() as mem:
             r = run(opts)
@@ -162,6 +162,8 @@ def main() -> None:
     ap.add_argument("--solver", default=None, help="the MPC's QP solver (default: the MPC's own)")
     ap.add_argument("--estimator", default="kalman")
     ap.add_argument("--no-record", action="store_true", help="run without the recorder")
+    ap.add_argument("--codec", choices=["json", "compact"], default="json",
+                    help="how every process publishes numeric arrays (cotwin run --codec)")
     ap.add_argument("--json", action="store_true", help="print only the JSON line")
     args = ap.parse_args()
     plan = [(int(n), "rule", {}) for n in args.rule.split(",") if n]
@@ -171,12 +173,13 @@ def main() -> None:
     for n, ctrl, options in plan:
         if not args.json:
             print(f"... {n} buildings, {ctrl}", file=sys.stderr, flush=True)
-        rows.append(bench(n, ctrl, options, not args.no_record, args.estimator))
+        rows.append(bench(n, ctrl, options, not args.no_record, args.estimator, args.codec))
         if not args.json:
             print(format_table(rows[-1:]).splitlines()[-1], file=sys.stderr, flush=True)
     if not args.json:
         print(f"one lockstep day (48 slots) of kolkata-summer through a cotwin router, estimator {args.estimator}, "
-              f"{'no recorder' if args.no_record else 'recorder on'}, {os.cpu_count()} cores (shared)")
+              f"{'no recorder' if args.no_record else 'recorder on'}, codec {args.codec}, "
+              f"{os.cpu_count()} cores (shared)")
         print(format_table(rows))
         for r in rows:
             print(f"peak RSS by process, {r['buildings']} {r['controller']}: "
