@@ -11,7 +11,8 @@ controller process serving all N, and (unless ``--no-record``) the recorder. Rep
 - loop: the day after start-up [s]; total: launch to the end, processes stopped [s];
 - peak memory: the largest sum, sampled every 0.25 s, of the resident set sizes of this process (the
   launcher) and every process it started [MB];
-- fallback slots (commands that came too late or never) over all buildings.
+- fallback slots (commands that came too late or never) over all buildings, and late commands (those
+  that came after their slot's deadline: a fallback slot without one is a command that never came).
 
 Aims (issue 12): 256 buildings with the rule controller in <= 60 s after start-up and <= 4 GB in all;
 64 buildings with the MPC in <= 120 s.
@@ -140,17 +141,19 @@ def bench(buildings: int, controller: str, options: dict, record: bool, estimato
             "peak_rss_mb": mem.peak_kb / 1024.0,
             "peak_rss_by_process_mb": {k: round(v / 1024.0) for k, v in sorted(mem.by_role.items())},
             "fallback_slots": sum(len(s["fallback_slots"]) for s in blds),
+            "stale_commands": sum(s.get("stale_commands", 0) for s in blds),
             "cost_rs_mean": sum(s["kpis"]["cost_rs"] for s in blds) / max(len(blds), 1)}
 
 
 def format_table(rows: list[dict]) -> str:
     hdr = (f"{'buildings':>9} {'controller':>12} {'procs':>5} {'start-up':>9} {'slot med':>9} {'slot p95':>9} "
-           f"{'loop':>7} {'total':>7} {'peak RSS':>9} {'fallback':>8}")
+           f"{'loop':>7} {'total':>7} {'peak RSS':>9} {'fallback':>8} {'late':>5}")
     lines = [hdr, "-" * len(hdr)]
     for r in rows:
         lines.append(f"{r['buildings']:>9} {r['controller']:>12} {r['processes']:>5} {r['startup_s']:>7.1f} s "
                      f"{r['slot_median_ms']:>6.0f} ms {r['slot_p95_ms']:>6.0f} ms {r['loop_s']:>5.1f} s "
-                     f"{r['total_s']:>5.1f} s {r['peak_rss_mb']:>6.0f} MB {r['fallback_slots']:>8}"
+                     f"{r['total_s']:>5.1f} s {r['peak_rss_mb']:>6.0f} MB {r['fallback_slots']:>8} "
+                     f"{r['stale_commands']:>5}"
                      + ("" if r["complete"] else "  (incomplete)"))
     return "\n".join(lines)
 
@@ -193,6 +196,7 @@ def main() -> None:
                     f"{tag}_slot_p95_ms": r["slot_p95_ms"], f"{tag}_loop_s": r["loop_s"],
                     f"{tag}_total_s": r["total_s"],
                     f"{tag}_peak_rss_mb": r["peak_rss_mb"], f"{tag}_fallback_slots": r["fallback_slots"],
+                    f"{tag}_late_commands": r["stale_commands"],
                     f"{tag}_processes": r["processes"], f"{tag}_complete": r["complete"]})
     print(json.dumps(out))
 
