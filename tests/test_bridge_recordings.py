@@ -91,7 +91,7 @@ def test_inspect_cli_prints_json_and_a_table():
     (("inspect", "pyproject.toml"), "not a readable Rerun recording"),
     (("replay", "no/such/file.rrd"), "no recording at"),
     (("run", "--days", "0", "--no-record", "--controller", "rule"), "days must be >= 1"),
-    (("run", "--estimator", "none", "--buildings", "0", "--controller", "rule"), "buildings must be in 1..50"),
+    (("run", "--estimator", "none", "--buildings", "0", "--controller", "rule"), "buildings must be in 1..1024, got 0"),
     (("run", "--record", "out.csv", "--controller", "rule"), "must end in .rrd"),
     (("twin", "--clock", "realtime", "--speed", "0"), "speed must be > 0"),
     (("record", "--out", "x.txt"), "must end in .rrd"),

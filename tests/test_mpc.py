@@ -258,7 +258,7 @@ def test_failed_solve_falls_back_and_the_loop_goes_on(summer):
 def test_bad_options_are_named():
     with pytest.raises(ValueError, match="mpc: horizon must be >= 2"):
         IntegratedMpc(horizon=1)
-    with pytest.raises(ValueError, match="solver must be 'piqp' or 'ipopt'"):
+    with pytest.raises(ValueError, match="solver must be one of piqp, .*ipopt, got"):
         IntegratedMpc(solver="gurobi")
 
 
