@@ -174,7 +174,8 @@ def main() -> None:
         print(f"Coil loads per m2 of floor, first {args.days} test days (reference: peak sensible {lo:.0f}-{hi:.0f} "
               "W/m2, offices in a hot climate)")
         print(f"{'scenario':16} {'building':18} {'ctrl':6} {'sens peak':>9} {'at':>16} {'sens mean':>9} "
-              f"{'lat peak':>8} {'lat mean':>8} {'lat share':>9} {'T max occ':>9} {'HVAC kWh':>8} {'cost Rs':>8} {'tdis Kh':>7}")
+              f"{'lat peak':>8} {'lat mean':>8} {'lat share':>9} {'T max occ':>9} {'HVAC kWh':>8} {'cost Rs':>8} "
+              f"{'tdis Kh':>7}")
         for r in rows:
             print(f"{r['scenario']:16} {r['building']:18} {r['controller']:6} {r['sensible_peak_w_m2']:9.1f} "
                   f"{r['sensible_peak_at']:>16} {r['sensible_mean_w_m2']:9.1f} {r['latent_peak_w_m2']:8.1f} "
