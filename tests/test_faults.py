@@ -230,9 +230,9 @@ def test_recorder_paused_then_killed_the_run_goes_on_and_the_recording_stays_rea
     summary = json.loads((tmp_path / "summary.json").read_text())
     fb = summary["fallback_slots"]                                   # nobody waits for the recorder
     assert summary["complete"] and not [k for k in fb if stopped_at <= k <= resumed_at + 1] and len(fb) <= STRAY, fb
-    with pytest.warns(Warning, match="no footer"):                 # not closed: the kill was abrupt ...
-        info = inspect_recording(rrd)                                # ... and yet readable
-        slots = sorted(m.slot for m in read_recording(rrd).messages("cotwin/kolkata/b1/measurement"))
+    info = inspect_recording(rrd)                                    # not closed: the kill was abrupt ...
+    assert info["status"] == "truncated" and "no footer" in info["truncated"], info["truncated"]
+    slots = sorted(m.slot for m in read_recording(rrd).messages("cotwin/kolkata/b1/measurement"))  # ... yet readable
     assert set(range(stopped_at)) <= set(slots), slots              # what came before the pause is there
     assert any(resumed_at < k < killed_at for k in slots), (slots, resumed_at, killed_at)  # and it went on after it
     assert max(slots) <= killed_at and info["buildings"]["cotwin/kolkata/b1"]["config"]
