@@ -111,7 +111,7 @@ def _recorded_prefix(rec, building: str | None) -> str:
 
 def recorded_scenario(path: str | Path, building: str | None = None):
     """The scenario the recorded config describes (None without a config)."""
-    from .inspect import read_recording
+    from .inspect_rrd import read_recording
     from .twin_node import scenario_from_config
 
     rec = read_recording(path)
@@ -125,7 +125,7 @@ def data_from_recording(path: str | Path, scenario, building: str | None = None)
     schedule's load densities for the gain bases."""
     from twin.calibrate import CalibrationData, gain_bases_kw
 
-    from .inspect import read_recording
+    from .inspect_rrd import read_recording
 
     rec = read_recording(path)
     prefix = _recorded_prefix(rec, building)

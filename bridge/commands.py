@@ -7,10 +7,12 @@ call those directly) and prints a table for people or one JSON object with ``--j
 from __future__ import annotations
 
 import json
+import os
+import signal
 import sys
 
 from .cli import _controller_options, controller_help
-from .session import add_zenoh_args, zenoh_options
+from .session import add_zenoh_args, loopback_endpoint, zenoh_options
 
 __all__ = ["add_subcommands"]
 
@@ -23,6 +25,13 @@ def _print(obj, as_json: bool, text: str | None = None) -> None:
 
 
 # ---------------------------------------------------------------------------------------------
+def _buildings(args) -> list[str] | None:
+    """``--buildings`` (a count or a list of ids) of a process serving several buildings, else None."""
+    from .fleet import parse_buildings
+
+    return parse_buildings(args.buildings) if args.buildings else None
+
+
 def cmd_twin(args) -> int:
     from .twin_node import TwinOptions, run_twin
 
@@ -31,66 +40,130 @@ def cmd_twin(args) -> int:
                        forecast_error=args.forecast_error, sensor_noise=not args.no_sensor_noise,
                        building_index=args.building_index, wait_for=[r for r in args.wait_for.split(",") if r],
                        start_timeout_s=args.start_timeout, summary=args.summary, trajectory=args.out)
-    summary = run_twin(opts, site=args.site, building=args.building, **zenoh_options(args))
-    short = {k: summary[k] for k in ("site", "building", "scenario", "slots", "complete", "fallback_slots",
-                                     "latency_ms", "kpis")}
+    ids = _buildings(args)
+    out = run_twin(opts, site=args.site, building=args.building, buildings=ids, **zenoh_options(args))
+    summaries = out if ids else {args.building: out}
+    short = {b: {k: s[k] for k in ("site", "building", "scenario", "slots", "complete", "fallback_slots",
+                                   "latency_ms", "kpis")} for b, s in summaries.items()}
     if args.json:
-        print(json.dumps(short))
+        print(json.dumps(short if ids else short[args.building]))
     else:
         from twin.kpi import format_kpi_table
 
-        print(format_kpi_table(summary["kpis"], f"cotwin twin {args.building}: {summary['slots']} slots, "
-                                                f"{len(summary['fallback_slots'])} on fallback"))
+        for b, s in summaries.items():
+            print(format_kpi_table(s["kpis"], f"cotwin twin {b}: {s['slots']} slots, "
+                                              f"{len(s['fallback_slots'])} on fallback"))
     return 0
 
 
 def cmd_estimate(args) -> int:
     from .estimator_node import run_estimator
 
+    ids = _buildings(args)
     out = run_estimator(site=args.site, building=args.building, estimator=args.estimator, scenario=args.scenario,
-                        config_timeout_s=args.config_timeout, model=args.model, **zenoh_options(args))
-    _print(out, args.json, f"cotwin estimate: {out['estimates']} estimates published")
+                        config_timeout_s=args.config_timeout, buildings=ids, model=args.model,
+                        **zenoh_options(args))
+    n = sum(o.get("estimates", 0) for o in out.values()) if ids else out["estimates"]
+    _print(out, args.json, f"cotwin estimate: {n} estimates published")
     return 0
 
 
 def cmd_control(args) -> int:
     from .controller_node import run_controller
 
+    ids = _buildings(args)
     out = run_controller(site=args.site, building=args.building, controller=args.controller,
                          options=_controller_options(args), seed=args.seed, source=args.source,
                          scenario=args.scenario, estimate_wait_s=args.estimate_wait,
-                         config_timeout_s=args.config_timeout, model=args.model, **zenoh_options(args))
-    _print(out, args.json, f"cotwin control: {out['commands']} commands published")
+                         config_timeout_s=args.config_timeout, buildings=ids, model=args.model,
+                         **zenoh_options(args))
+    n = sum(o.get("commands", 0) for o in out.values()) if ids else out["commands"]
+    _print(out, args.json, f"cotwin control: {n} commands published")
     return 0
 
 
+def _say(text: str) -> None:
+    """A line for the person at the terminal (stderr: stdout is the result)."""
+    print(text, file=sys.stderr, flush=True)
+
+
+def _live_stream(args):
+    """The live stream the ``--serve`` options ask for (ports resolved: a taken port is an error here)."""
+    from .recorder import LiveStream
+
+    if not args.serve:
+        return None
+    return LiveStream(args.grpc_bind, args.grpc_port, not args.no_web, args.web_port)
+
+
 def cmd_record(args) -> int:
+    from .launcher import LOCAL_ENDPOINT
     from .recorder import run_recorder
 
-    out = run_recorder(path=args.out, site=args.site, serve=args.serve, grpc_port=args.grpc_port,
-                       grpc_bind=args.grpc_bind,
-                       **zenoh_options(args))
+    live = _live_stream(args)
+    zo = zenoh_options(args)
+    if (not zo["listen"] and not zo["connect"] and zo["mode"] in (None, "peer") and not zo["zenoh_file"]
+            and not zo["secure"] and not os.environ.get("ZENOH_CONFIG")):
+        # no endpoints, no configuration: join an open `cotwin run` on this machine (its launcher listens
+        # there), now or when it starts
+        zo["connect"], zo["listen"] = [LOCAL_ENDPOINT], [loopback_endpoint()]
+        _say(f"cotwin record: joining the run on {LOCAL_ENDPOINT} (where `cotwin run` listens), now or when one "
+             "starts; --connect ENDPOINT joins another")
+
+    def ready(recorder) -> None:
+        if live is not None:
+            _say(live.describe())
+        _say(f"cotwin record: recording site {args.site} into {recorder.path}; Ctrl-C to stop")
+
+    out = run_recorder(path=args.out, site=args.site, live=live, on_ready=ready, **zo)
     _print(out, args.json, f"cotwin record: {out['messages']} messages into {out['path']}")
+    if not out["messages"]:  # said, and a failure: nothing of site args.site reached the recorder
+        _say(f"cotwin record: no message of site {args.site!r} arrived (endpoints: listen {zo['listen']}, connect "
+             f"{zo['connect']}); is a run going, on this site?")
+        return 1
     return 0
 
 
 def cmd_run(args) -> int:
-    from .launcher import RunOptions, format_run, run
+    from .launcher import LOCAL_ENDPOINT, RunOptions, format_run, run
 
     opts = RunOptions(scenario=args.scenario, controller=args.controller, options=_controller_options(args),
                       days=args.days, seed=args.seed, record=args.record, no_record=args.no_record,
-                      estimator=args.estimator, buildings=args.buildings, site=args.site, listen=args.listen,
+                      estimator=args.estimator, buildings=args.buildings, procs=args.procs, site=args.site,
+                      listen=args.listen,
                       connect=args.connect, mode=args.mode or "peer", zenoh_file=args.zenoh_file, secure=args.secure,
                       router=args.router, codec=args.codec, clock=args.clock, speed=args.speed,
                       timeout_s=args.timeout, sensor_noise=not args.no_sensor_noise,
                       forecast_error=args.forecast_error, log_dir=args.log_dir, progress=not args.json,
-                      serve=args.serve, model=args.model)
-    return _launch("run", run, opts, format_run, args.json, ok=lambda r: bool(r.get("complete")))
+                      serve=args.serve, model=args.model, grpc_port=args.grpc_port, grpc_bind=args.grpc_bind,
+                      web=not args.no_web,
+                      web_port=args.web_port,
+                      serve_linger_s=args.serve_linger,
+                      local_endpoint=None if args.local_endpoint == "none" else args.local_endpoint or LOCAL_ENDPOINT,
+                      notify=_say)
+    # a recorder that failed means a recording that may lack part of the run: not a success
+    return _launch("run", run, opts, format_run, args.json,
+                   ok=lambda r: bool(r.get("complete")) and "recorder" not in r.get("failed_processes", {}))
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
 
 
 def _launch(name: str, job, opts, fmt, as_json: bool, ok=lambda r: True) -> int:
-    """Run a multi-process job: a process that could not start, or Ctrl-C, is a one-line message (the
-    processes are stopped either way); the result prints as a table or JSON."""
+    """Run a multi-process job: a process that could not start, or Ctrl-C (or SIGTERM), is a one-line
+    message (the processes are stopped either way); the result prints as a table or JSON, as soon as
+    the job hands it over (a live stream may stay up after that)."""
+    shown: list[dict] = []
+
+    def show(result: dict) -> None:
+        if not shown:
+            shown.append(result)
+            print(json.dumps(result, default=str) if as_json else fmt(result), flush=True)
+
+    if hasattr(opts, "on_result"):
+        opts.on_result = show
+    signal.signal(signal.SIGTERM, _interrupt)
     try:
         result = job(opts)
     except RuntimeError as e:  # a process that could not start: its log tail says why
@@ -99,18 +172,21 @@ def _launch(name: str, job, opts, fmt, as_json: bool, ok=lambda r: True) -> int:
     except KeyboardInterrupt:
         print(f"cotwin {name}: interrupted; the processes were stopped", file=sys.stderr)
         return 130
-    print(json.dumps(result, default=str) if as_json else fmt(result))
+    show(result)
     return 0 if ok(result) else 1
 
 
 def cmd_inspect(args) -> int:
-    from .inspect import format_inspection, inspect_recording
+    from .inspect_rrd import format_inspection, inspect_recording
 
     out = inspect_recording(args.file)
     if args.json:
         print(json.dumps(out, default=str))
     else:
         print(format_inspection(out))
+    if out["status"] != "complete":  # empty, truncated or incomplete: say so, and fail
+        print(f"cotwin inspect: {args.file}: {out['status']}: {'; '.join(out['problems'])}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -125,12 +201,36 @@ def cmd_replay(args) -> int:
     return _launch("replay", replay, opts, format_replay, args.json)
 
 
+def _buildings_arg(s) -> None:
+    s.add_argument("--buildings", metavar="N|b1,b2,...",
+                   help="serve several buildings from this one process: a count (b1..bN) or a list of ids "
+                        "(instead of --building)")
+
+
 # ---------------------------------------------------------------------------------------------
 def _scenario_arg(s, required_default: str | None = "kolkata-summer") -> None:
     if required_default:
         s.add_argument("--scenario", default=required_default, help="shipped scenario name or path to a .toml")
     else:
         s.add_argument("--scenario", help="scenario of the plant model (default: ask the twin's config)")
+
+
+def add_serve_args(s, linger: bool = False) -> None:
+    """The live-view options (defined once: record and run)."""
+    g = s.add_argument_group("live view")
+    g.add_argument("--serve", action="store_true",
+                   help="also stream the recording to Rerun viewers while it is written; prints what to open "
+                        "(`rerun rerun+http://...` or the web viewer's address)")
+    g.add_argument("--grpc-port", type=int,
+                   help="port of the live stream (default 9876 if free, else any free port; 0: any free port; "
+                        "a port given here must be free)")
+    g.add_argument("--grpc-bind", default="127.0.0.1",
+                   help="address the live stream binds to (0.0.0.0 for viewers on other machines)")
+    g.add_argument("--web-port", type=int, help="port of the web viewer (default 9090 if free, else any free port)")
+    g.add_argument("--no-web", action="store_true", help="do not host the web viewer")
+    if linger:
+        g.add_argument("--serve-linger", type=float, metavar="SECONDS",
+                       help="after the run, keep the live stream up this long (default: until Ctrl-C)")
 
 
 def add_subcommands(sub, add_controller_args) -> None:
@@ -153,9 +253,11 @@ def add_subcommands(sub, add_controller_args) -> None:
     s.add_argument("--building-index", type=int, default=0, help="offsets the sensor seed in a fleet")
     s.add_argument("--wait-for", default="", help="roles to wait for before slot 0, e.g. controller,recorder")
     s.add_argument("--start-timeout", type=float, default=60.0)
-    s.add_argument("--summary", help="write the summary JSON here at the end")
+    s.add_argument("--summary", help="write the summary JSON here at the end ({building} in the path: one file "
+                                     "per building of a fleet twin)")
     s.add_argument("--out", help="write the trajectory (.csv or .parquet) here at the end")
     s.add_argument("--json", action="store_true")
+    _buildings_arg(s)
     add_zenoh_args(s)
     s.set_defaults(func=cmd_twin)
 
@@ -166,6 +268,7 @@ def add_subcommands(sub, add_controller_args) -> None:
     s.add_argument("--model", help="model file (cotwin calibrate) to plan and estimate with instead of the plant's "
                                    "parameters (a plant that publishes no building model)")
     s.add_argument("--json", action="store_true")
+    _buildings_arg(s)
     add_zenoh_args(s)
     s.set_defaults(func=cmd_estimate)
 
@@ -181,16 +284,16 @@ def add_subcommands(sub, add_controller_args) -> None:
                                    "parameters (a plant that publishes no building model)")
     s.add_argument("--json", action="store_true")
     add_controller_args(s)
+    _buildings_arg(s)
     add_zenoh_args(s)
     s.set_defaults(func=cmd_control)
 
-    s = sub.add_parser("record", help="record cotwin/** into a Rerun .rrd (headless)")
+    s = sub.add_parser("record", help="record cotwin/** into a Rerun .rrd; --serve also streams it to viewers",
+                       description="Record every message of a site into a Rerun recording. Without --listen or "
+                       "--connect it joins a `cotwin run` on this machine (on tcp/127.0.0.1:7447).")
     s.add_argument("--out", help="path of the .rrd (default recordings/cotwin-<time>.rrd)")
-    s.add_argument("--serve", action="store_true", help="also serve a live Rerun viewer stream (gRPC)")
-    s.add_argument("--grpc-port", type=int, default=9876, help="port of the live viewer stream with --serve")
-    s.add_argument("--grpc-bind", default="127.0.0.1",
-                   help="address the live viewer stream binds to (0.0.0.0 for viewers on other machines)")
     s.add_argument("--json", action="store_true")
+    add_serve_args(s)
     add_zenoh_args(s, building=False)
     s.set_defaults(func=cmd_record)
 
@@ -202,10 +305,12 @@ def add_subcommands(sub, add_controller_args) -> None:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--record", help="path of the .rrd (default recordings/run-<scenario>-<controller>-<time>.rrd)")
     s.add_argument("--no-record", action="store_true", help="run without a recorder")
-    s.add_argument("--serve", action="store_true", help="the recorder also serves a live viewer stream")
     s.add_argument("--estimator", choices=ESTIMATOR_CHOICES, default="kalman",
                    help=f"{estimator_help()}; none: the controller acts on the raw measurement")
-    s.add_argument("--buildings", type=int, default=1, help="number of buildings (twins) under the site")
+    s.add_argument("--buildings", type=int, default=1, help="number of buildings under the site")
+    s.add_argument("--procs", type=int,
+                   help="processes per role (twin, estimator, controller), each serving a share of the buildings "
+                        "(default: one of each for the whole site; one per building in secure mode)")
     s.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
     s.add_argument("--speed", type=float, default=1.0)
     s.add_argument("--timeout", type=float, default=30.0, help="twin's longest wait for a command [s]")
@@ -217,11 +322,18 @@ def add_subcommands(sub, add_controller_args) -> None:
     s.add_argument("--model", help="model file (cotwin calibrate) the estimator and the controller are given "
                                    "instead of the plant's parameters (a plant that publishes no building model)")
     s.add_argument("--json", action="store_true")
+    s.add_argument("--local-endpoint", metavar="ENDPOINT",
+                   help="also listen here if it is free, so that processes started without endpoints on this "
+                        "machine (e.g. `cotwin record`) join the run (default tcp/127.0.0.1:7447; 'none': do not)")
+    add_serve_args(s, linger=True)
     add_controller_args(s)
     add_zenoh_args(s, building=False)
     s.set_defaults(func=cmd_run)
 
-    s = sub.add_parser("inspect", help="what a .rrd recording holds, and the KPIs of its measurements")
+    s = sub.add_parser("inspect", help="what a .rrd recording holds, and the KPIs of its measurements",
+                       description="Name the run (scenario, controller, estimator, dates), list the entities with "
+                       "their row counts and the messages per key, check the layout's panels, recompute the KPIs. "
+                       "Exits 1 for an empty, truncated or incomplete recording, 2 for an unreadable one.")
     s.add_argument("file")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_inspect)

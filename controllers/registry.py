@@ -60,6 +60,8 @@ OPTIONS: dict[str, Option] = {
     "checkpoint": Option("checkpoint", str, "learning controller checkpoint folder (default: the shipped one)"),
     "observer": Option("observer", str, "offset-free disturbance without an estimator: gain (integrator) or kalman"),
     "back_off_k": Option("back-off", float, "MPC comfort band tightened at both edges [K]"),
+    "solver": Option("solver", str, "MPC solver: piqp (default), osqp, proxqp, qpoases, daqp, hpipm, fatrop "
+                                    "(QP plugins of CasADi) or ipopt (the exact problem)"),
 }
 
 
@@ -87,8 +89,8 @@ class Entry:
         return getattr(importlib.import_module(module), attr)
 
 
-_MPC = ("horizon", "observer", "back_off_k")
-_EMPC = ("horizon", "w_e", "w_c", "observer", "back_off_k")
+_MPC = ("horizon", "solver", "observer", "back_off_k")
+_EMPC = ("horizon", "w_e", "w_c", "solver", "observer", "back_off_k")
 
 CONTROLLERS: dict[str, Entry] = {e.name: e for e in (
     Entry("rule", "controllers.rule:RuleBasedController", "rule-based baseline: thermostat, price-driven battery"),

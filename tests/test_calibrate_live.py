@@ -5,7 +5,7 @@ are in the recording."""
 import pytest
 
 from bridge.calibrate_commands import run_calibrate
-from bridge.inspect import read_recording
+from bridge.inspect_rrd import read_recording
 from bridge.launcher import RunOptions, run
 
 pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
