@@ -15,17 +15,6 @@ from twin.sim import simulate
 
 FOLDERS = sorted(p.parent for p in CHECKPOINTS.glob("*/*/kpis.json"))
 
-#: Scenarios whose plant changed after their checkpoints were trained: the recorded KPIs are those of the old
-#: plant, so the checkpoints are stale until they are retrained (the recorded numbers are never edited).
-STALE = {"kolkata-summer": "trained on the v0.1 default building; the ECBC envelope, resized HVAC, ventilation "
-                           "air and latent load of v0.2 change every KPI until the agents are retrained"}
-
-
-def _case(folder: Path):
-    reason = STALE.get(folder.parent.name)
-    marks = [pytest.mark.xfail(strict=True, reason=reason)] if reason else []
-    return pytest.param(folder, id=f"{folder.parent.name}/{folder.name}", marks=marks)
-
 
 def _mpc_available() -> bool:
     try:
@@ -57,7 +46,7 @@ def test_shipped_checkpoint_is_the_one_its_record_describes(folder: Path):
     assert cfg["state_version"] == 5 and cfg["hyperparameters"]["scenario"] == rec["scenario"]
 
 
-@pytest.mark.parametrize("folder", [_case(p) for p in FOLDERS])
+@pytest.mark.parametrize("folder", FOLDERS, ids=[f"{p.parent.name}/{p.name}" for p in FOLDERS])
 def test_shipped_checkpoint_reproduces_its_recorded_kpis(folder: Path):
     rec = json.loads((folder / "kpis.json").read_text())
     if rec["agent"].startswith("combo") and not _mpc_available():
