@@ -27,7 +27,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from bridge.inspect import read_recording
+from bridge.inspect_rrd import read_recording
 from bridge.keys import Keys
 from bridge.launcher import RunOptions, run
 from bridge.messages import CommandMsg, encode, header_for
