@@ -42,6 +42,7 @@ through the zone model.
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 from collections.abc import Mapping, Sequence
@@ -50,6 +51,7 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 
 from twin.battery import soc_affine
+from twin.forecast import model_gains_kw
 from twin.interface import Observation
 from twin.params import PlantParams
 from twin.zones import zone_input_k_s, zone_transition
@@ -159,12 +161,29 @@ def default_process_noise_std(scenario) -> dict[str, float]:
 
     Returns ``{"temperature_c": [K], "disturbance_kw": [kW], "soc": [-], "outdoor_c": [K]}``.
     """
-    p, s = scenario.params, scenario.sensors
+    p, s = controller_model(scenario), scenario.sensors
     meter_soc = float(s.power_noise_kw) * p.slot_s / 3600.0 / p.battery.capacity_kwh
     return {"temperature_c": PROCESS_NOISE_STD["temperature_c"],
             "disturbance_kw": PROCESS_NOISE_STD["disturbance_kw"],
             "soc": math.hypot(PROCESS_NOISE_STD["soc"], meter_soc),
             "outdoor_c": float(s.outdoor_noise_c)}
+
+
+# ---- shadow mode ----
+
+#: slots over which the shadow residual's RMS is taken (a day of half-hour slots)
+SHADOW_WINDOW_SLOTS = 48
+
+
+def shadow_reference_c(scenario) -> float:
+    """The one-slot residual RMS of a model that fits: the calibration's own figure on its held-out days
+    (``[calibration] residual_reference_c`` of the model file the controllers are told), else what the
+    sensor noise alone gives (sqrt(2) times the zone sensor's noise, at least 0.05 C). [C]"""
+    cal = (getattr(scenario, "model_table", None) or {}).get("calibration") or {}
+    ref = cal.get("residual_reference_c")
+    if isinstance(ref, (int, float)) and ref > 0:
+        return float(ref)
+    return max(math.sqrt(2.0) * float(scenario.sensors.temperature_noise_c), 0.05)
 
 
 # ---- the estimator ----
@@ -232,6 +251,8 @@ class ZoneEstimator:
         self.kf.Q, self.kf.R, self.kf.H = self.Q.copy(), self.R.copy(), self.H.copy()
         self.diagnostics: dict = {}
         self._ready = False
+        self.shadow_reference_c = shadow_reference_c(scenario)
+        """The one-slot residual RMS that counts as a fit (drift score 1). [C]"""
 
     # ---- noise ----
     def _process_noise(self, spec) -> tuple[np.ndarray, float]:
@@ -300,6 +321,7 @@ class ZoneEstimator:
         self.kf.x = x[:, None].copy()
         self.kf.P = np.diag(var)
         self._first = True
+        self._shadow: collections.deque = collections.deque(maxlen=SHADOW_WINDOW_SLOTS)
         self._ready = True
         self._last_reading = np.full(n, np.nan)
         self._repeats = np.zeros(n, int)
@@ -318,7 +340,9 @@ class ZoneEstimator:
             ``outdoor_temperature_c`` (over the previous slot [C]; the reading at the slot boundary
             will do: 1 K of error over one slot moves a zone by 0.02-0.045 K); ``battery_kw`` (mean
             over the previous slot, + charging [kW], default 0); ``gains_forecast_kw`` (n, the nominal
-            gains of the previous slot [kW], default 0, which leaves the whole gain to ``d``).
+            gains of the previous slot [kW], default 0, which leaves the whole gain to ``d``); ``forecast``
+            (the :class:`twin.forecast.Forecast` of the previous slot: if given, the gains are this filter's
+            model's, :func:`twin.forecast.model_gains_kw` of its lead 0, instead of ``gains_forecast_kw``).
             ``flow_kg_s`` and ``outdoor_temperature_c`` may be absent on the first call after a reset.
 
         Returns
@@ -333,9 +357,15 @@ class ZoneEstimator:
             raise RuntimeError("estimator: call reset() before update()")
         n = self.n
         m = _parse_measurement(measurement, n, need_inputs=not self._first)
+        fc = measurement.get("forecast")
+        if fc is not None:  # the slot just past as forecast: the gains by this filter's own model
+            m["gains_forecast_kw"] = model_gains_kw(fc, self.params.building, self.scenario.loads)[0]
+        shadow = None
         if not self._first:
             f, u = slot_model(self.params, m["flow_kg_s"], m["outdoor_temperature_c"], m["gains_forecast_kw"],
                               m["battery_kw"])
+            # shadow mode: the model alone (no disturbance) one slot ahead from the last estimate
+            shadow = f[:n, :n] @ self.kf.x[:n, 0] + u[:n]
             q = self.Q
             if self.outdoor_noise_c > 0:
                 g = np.zeros(2 * n + 1)
@@ -371,6 +401,7 @@ class ZoneEstimator:
         outside = present & (np.abs(normalised) > self.gate_sigma)
         rejected = [int(i) for i in np.nonzero((gated[:n] & ~reaccepted[:n]) | stuck | (stale & outside[:n]))[0]]
         self.diagnostics = {
+            **self._shadow_diagnostics(shadow, z[:n]),
             "soc_rejected": bool(gated[n] and not reaccepted[n]),
             "stuck_zones": [int(i) for i in np.nonzero(stuck)[0]],
             "stale_zones": [int(i) for i in np.nonzero(stale)[0]],
@@ -379,6 +410,20 @@ class ZoneEstimator:
         }
         return self.estimate(slot=m["slot"], rejected=rejected,
                              predicted_only=[int(i) for i in np.nonzero(~use[:n])[0]])
+
+    def _shadow_diagnostics(self, predicted, readings) -> dict:
+        """Shadow mode: each zone's reading minus the model's one-slot prediction from the last estimate
+        without the disturbance (what the model alone explains), their RMS over the last day, and the
+        drift score: that RMS over :attr:`shadow_reference_c` (about 1 while the model fits the building)."""
+        if predicted is None:
+            return {"shadow_residual_c": [None] * self.n, "shadow_rms_c": None, "drift_score": None}
+        res = np.where(np.isnan(readings), np.nan, readings - predicted)
+        self._shadow.append(res)
+        window = np.array(self._shadow)
+        ok = np.isfinite(window)
+        rms = float(np.sqrt(np.mean(window[ok] ** 2))) if ok.any() else None
+        return {"shadow_residual_c": [None if not np.isfinite(v) else float(v) for v in res],
+                "shadow_rms_c": rms, "drift_score": None if rms is None else rms / self.shadow_reference_c}
 
     def estimate(self, *, slot: int | None = None, rejected=(), predicted_only=()) -> dict:
         """The current estimate as a JSON-ready dict (the shape :meth:`update` returns)."""

@@ -58,6 +58,8 @@ OPTIONS: dict[str, Option] = {
     "w_e": Option("w-e", float, "eMPC energy weight w_E in [0, 1]"),
     "w_c": Option("w-c", float, "eMPC comfort weight w_c in [0, 1]"),
     "checkpoint": Option("checkpoint", str, "learning controller checkpoint folder (default: the shipped one)"),
+    "observer": Option("observer", str, "offset-free disturbance without an estimator: gain (integrator) or kalman"),
+    "back_off_k": Option("back-off", float, "MPC comfort band tightened at both edges [K]"),
     "solver": Option("solver", str, "MPC solver: piqp (default), osqp, proxqp, qpoases, daqp, hpipm, fatrop "
                                     "(QP plugins of CasADi) or ipopt (the exact problem)"),
 }
@@ -87,8 +89,8 @@ class Entry:
         return getattr(importlib.import_module(module), attr)
 
 
-_MPC = ("horizon", "solver")
-_EMPC = ("horizon", "w_e", "w_c", "solver")
+_MPC = ("horizon", "solver", "observer", "back_off_k")
+_EMPC = ("horizon", "w_e", "w_c", "solver", "observer", "back_off_k")
 
 CONTROLLERS: dict[str, Entry] = {e.name: e for e in (
     Entry("rule", "controllers.rule:RuleBasedController", "rule-based baseline: thermostat, price-driven battery"),
@@ -105,6 +107,8 @@ CONTROLLERS: dict[str, Entry] = {e.name: e for e in (
           ("checkpoint",), trainable="ddpg:pure"),
     Entry("td3", "controllers.drl:Td3Controller", "pure TD3: battery and zone airflows", ("checkpoint",),
           trainable="td3:pure"),
+    Entry("excite", "controllers.excite:ExcitationController",
+          "rule controller with a random airflow while unoccupied (an identification experiment)", in_compare=False),
 )}
 
 ESTIMATORS: dict[str, Entry] = {e.name: e for e in (
