@@ -10,6 +10,7 @@ import json
 import sys
 
 from .cli import _controller_options, controller_help
+from .keys import MAX_BUILDINGS
 from .session import add_zenoh_args, zenoh_options
 
 __all__ = ["add_subcommands"]
@@ -68,7 +69,8 @@ def cmd_record(args) -> int:
     from .recorder import run_recorder
 
     out = run_recorder(path=args.out, site=args.site, serve=args.serve, grpc_port=args.grpc_port,
-                       grpc_bind=args.grpc_bind,
+                       grpc_bind=args.grpc_bind, buildings=args.buildings.split(",") if args.buildings else None,
+                       max_buildings=args.max_buildings, summary=args.summary,
                        **zenoh_options(args))
     _print(out, args.json, f"cotwin record: {out['messages']} messages into {out['path']}")
     return 0
@@ -186,6 +188,11 @@ def add_subcommands(sub, add_controller_args) -> None:
     s.add_argument("--grpc-port", type=int, default=9876, help="port of the live viewer stream with --serve")
     s.add_argument("--grpc-bind", default="127.0.0.1",
                    help="address the live viewer stream binds to (0.0.0.0 for viewers on other machines)")
+    s.add_argument("--buildings", metavar="LIST",
+                   help="record only these buildings (comma-separated ids); messages for others are counted, not kept")
+    s.add_argument("--max-buildings", type=int, default=MAX_BUILDINGS,
+                   help=f"without --buildings: record the first N buildings that show up (default {MAX_BUILDINGS})")
+    s.add_argument("--summary", metavar="FILE", help="write the counts and counters as JSON here at the end")
     s.add_argument("--json", action="store_true")
     add_zenoh_args(s, building=False)
     s.set_defaults(func=cmd_record)

@@ -28,13 +28,15 @@ from twin.scenario import Scenario, load_scenario
 from .convert import ReadingFiller, forecast_from_msg, observation_from
 from .estimator_node import fetch_scenario
 from .messages import CommandMsg, Estimate, ForecastMsg, Measurement, encode, jsonable
-from .session import NodeBase
+from .session import NodeBase, SlotGuard
 
 __all__ = ["run_controller", "build_controller", "SOURCES"]
 
 log = logging.getLogger("cotwin.control")
 
 SOURCES = ("measurement", "estimate")
+#: most slots the controller keeps waiting for their measurement, forecast or estimate [slots]
+MAX_PENDING = 64
 
 
 def build_controller(name: str, **options):
@@ -86,9 +88,10 @@ def run_controller(*, site: str, building: str, controller: str = "rule", option
         pending: dict[int, _Slot] = {}
         last_acted = -1
         stats = {"commands": 0, "errors": 0, "from_measurement": 0, "from_estimate": 0, "short_forecasts": 0,
-                 "act_ms_max": 0.0, "resets": 0}
+                 "act_ms_max": 0.0, "resets": 0, "skipped_slots": 0}
         node.extra_diagnostics = stats
         warned_short = False
+        guard = SlotGuard(sc.params.slots_per_day)
         while not node.stop:
             wait = 0.5
             waiting = [s for k, s in pending.items() if k > last_acted and s.t_ready is not None]
@@ -98,19 +101,23 @@ def run_controller(*, site: str, building: str, controller: str = "rule", option
             if item is not None:
                 msg = node.decode(item)
                 if isinstance(msg, (Measurement, ForecastMsg, Estimate)):
-                    if msg.slot == 0 and last_acted > 0 and isinstance(msg, Measurement):
-                        log.info("controller: slot 0 again: a new run, resetting %s", controller)
-                        ctrl.reset(sc, seed)
-                        filler = ReadingFiller(sc.n_zones, sc.comfort.setpoint_c, sc.initial.soc)
-                        first = pending.get(0)  # the new run's forecast (and estimate) of slot 0 came first
-                        pending.clear()
-                        if first is not None:
-                            pending[0] = first
-                        last_acted = -1
-                        stats["resets"] += 1
-                    if msg.slot > last_acted or msg.slot == 0:  # slot 0 may begin a new run: kept until then
+                    label = msg.KIND
+                    is_meas = isinstance(msg, Measurement)
+                    verdict = node.admit(guard, label, msg, lead=is_meas)
+                    if verdict == "new_run" and is_meas:
+                        if last_acted >= 0:
+                            log.info("controller: slot %d again: a new run, resetting %s", msg.slot, controller)
+                            ctrl.reset(sc, seed)
+                            filler = ReadingFiller(sc.n_zones, sc.comfort.setpoint_c, sc.initial.soc)
+                            stats["resets"] += 1
+                        # the new run's forecast (and estimate) of this slot came first: kept, the rest dropped
+                        pending = {k: v for k, v in pending.items() if k <= msg.slot}
+                        last_acted = msg.slot - 1
+                    if verdict is None:
+                        pass
+                    elif msg.slot > last_acted or verdict == "new_run":  # a new run's first slot: kept until then
                         slot = pending.setdefault(msg.slot, _Slot())
-                        if isinstance(msg, Measurement):
+                        if is_meas:
                             node.plant_done = bool(msg.final)
                             slot.m = msg
                             slot.t_m = item.t_wall
@@ -120,8 +127,14 @@ def run_controller(*, site: str, building: str, controller: str = "rule", option
                             slot.e = msg
                         if slot.m is not None and slot.f is not None and slot.t_ready is None:
                             slot.t_ready = time.perf_counter()
+                        if len(pending) > MAX_PENDING:  # bounded: the oldest slots go first (counted)
+                            for j in sorted(pending)[:len(pending) - MAX_PENDING]:
+                                del pending[j]
+                                node.counters.ignore("pending", "over_capacity", node.role)
                     else:
-                        node.counters.ignored[item.key.rsplit("/", 1)[-1]] += 1
+                        node.counters.ignore(label, "late", node.role, f"slot {msg.slot}, acted on {last_acted}")
+                elif msg is not None:
+                    node.counters.ignore(item.key.rsplit("/", 1)[-1], "not_read", node.role)
             # the newest slot whose measurement and forecast are in
             ready = [k for k, s in pending.items() if k > last_acted and s.m is not None and s.f is not None]
             if not ready:
@@ -142,6 +155,8 @@ def run_controller(*, site: str, building: str, controller: str = "rule", option
                 warned_short = True
             last_acted = k
             for old in [j for j in pending if j <= k]:
+                if old < k and pending[old].m is not None:  # measured but overtaken by a newer slot: no command
+                    stats["skipped_slots"] += 1
                 del pending[old]
         return {"counters": node.counters.as_dict(), **stats}
 

@@ -24,8 +24,8 @@ import zenoh
 from twin.scenario import Scenario, load_scenario
 
 from .convert import estimator_input
-from .messages import ConfigMsg, Estimate, ForecastMsg, Measurement, decode, jsonable
-from .session import NodeBase
+from .messages import ConfigMsg, Estimate, ForecastMsg, Measurement, MessageError, decode, encode, jsonable
+from .session import NodeBase, SlotGuard, compact_codec
 
 __all__ = ["make_estimator", "run_estimator", "fetch_scenario"]
 
@@ -93,8 +93,9 @@ def run_estimator(*, site: str, building: str, estimator: str = "kalman", scenar
         forecasts: dict[int, ForecastMsg] = {}
         previous: Measurement | None = None
         started = False
-        stats = {"estimates": 0, "gaps": 0, "out_of_order": 0, "update_ms_max": 0.0}
+        stats = {"estimates": 0, "gaps": 0, "out_of_order": 0, "update_ms_max": 0.0, "estimator_errors": 0}
         node.extra_diagnostics = stats
+        guard = SlotGuard(sc.params.slots_per_day)
         while not node.stop:
             item = node.inbox.get(0.5)
             if item is None:
@@ -102,22 +103,27 @@ def run_estimator(*, site: str, building: str, estimator: str = "kalman", scenar
             msg = node.decode(item)
             if msg is None:
                 continue
+            if not isinstance(msg, (ForecastMsg, Measurement)):
+                node.counters.ignore(item.key.rsplit("/", 1)[-1], "not_read", node.role)
+                continue
+            label = msg.KIND
+            verdict = node.admit(guard, label, msg, lead=label == "measurement")
+            if verdict is None:
+                if label == "measurement":
+                    stats["out_of_order"] += 1
+                continue
             if isinstance(msg, ForecastMsg):
+                if verdict == "new_run":  # the new run's forecasts replace the old run's
+                    forecasts.clear()
                 forecasts[msg.slot] = msg
-                for k in [k for k in forecasts if k < msg.slot - 2]:
+                for k in [k for k in forecasts if k < msg.slot - 2 or k > msg.slot]:
                     del forecasts[k]
                 continue
-            if not isinstance(msg, Measurement):
-                continue
             node.plant_done = bool(msg.final)
-            if previous is not None and msg.slot <= previous.slot:
-                if msg.slot == 0 and previous.slot > 0:  # a new run (or a replay) from the start: start afresh
-                    log.info("estimator: slot 0 again: a new run, resetting")
-                    started, previous = False, None
-                else:
-                    stats["out_of_order"] += 1
-                    continue
-            if previous is not None and msg.slot > previous.slot + 1:
+            if verdict == "new_run" and previous is not None:  # a new run (or a replay) from the start: afresh
+                log.info("estimator: slot %d again: a new run, resetting", msg.slot)
+                started, previous = False, None
+            elif verdict in ("gap", "jump") and previous is not None:
                 stats["gaps"] += 1
                 log.info("estimator: gap of %d slots before slot %d", msg.slot - previous.slot - 1, msg.slot)
             m = estimator_input(msg, previous, forecasts.get(msg.slot - 1))
@@ -127,8 +133,12 @@ def run_estimator(*, site: str, building: str, estimator: str = "kalman", scenar
                     est.reset(m)
                     started = True
                 out = est.update(m)
-            except (ValueError, np.linalg.LinAlgError) as e:
-                node.counters.reject("measurement", f"estimator refused it: {e}", node.role)
+            except Exception as e:  # noqa: BLE001 - no measurement may stop the estimator
+                stats["estimator_errors"] += 1
+                node.counters.reject("measurement", f"the estimator failed on it: {type(e).__name__}: {e}", node.role)
+                if not isinstance(e, (ValueError, np.linalg.LinAlgError)):  # its state may be half-updated
+                    log.exception("estimator: unexpected failure at slot %d; starting afresh", msg.slot)
+                    started, previous = False, None
                 continue
             ms = (time.perf_counter() - t0) * 1e3
             stats["update_ms_max"] = max(stats["update_ms_max"], ms)
@@ -137,11 +147,20 @@ def run_estimator(*, site: str, building: str, estimator: str = "kalman", scenar
             node.last_header = hdr
             soc = min(max(float(out["soc"]), 0.0), 1.0)
             cov = [[v if math.isfinite(v) else 1e6 for v in row] for row in out["covariance"]]
-            node.put(keys.estimate, Estimate(**hdr, zone_temperature_c=list(out["zone_temperature_c"]),
-                                             disturbance_kw=list(out["disturbance_kw"]), soc=soc, covariance=cov,
-                                             estimator=estimator,
-                                             innovation_rejected=list(out.get("innovation_rejected", [])),
-                                             predicted_only=list(out.get("predicted_only", []))))
+            est_msg = Estimate(**hdr, zone_temperature_c=list(out["zone_temperature_c"]),
+                               disturbance_kw=list(out["disturbance_kw"]), soc=soc, covariance=cov,
+                               estimator=estimator, innovation_rejected=list(out.get("innovation_rejected", [])),
+                               predicted_only=list(out.get("predicted_only", [])))
+            try:  # what it publishes must pass its receivers' checks: a state gone out of range is not sent
+                payload = encode(est_msg, compact=compact_codec())
+                decode(payload, kind="estimate", n_zones=sc.n_zones)
+            except (MessageError, OverflowError, ValueError) as e:
+                stats["estimator_errors"] += 1
+                node.counters.reject("measurement", f"the estimate it led to is out of range ({e}); starting afresh",
+                                     node.role)
+                started, previous = False, None
+                continue
+            node.put(keys.estimate, payload)
             stats["estimates"] += 1
             diag = jsonable(getattr(est, "diagnostics", {}) or {})
             node.publish_diagnostics(hdr, update_ms=ms, estimator_diagnostics=diag,

@@ -30,6 +30,8 @@ __all__ = ["ROOT", "SITE_BUILDING", "KINDS", "ROLE_KINDS", "ID_PATTERN", "Keys",
 
 ROOT = "cotwin"
 SITE_BUILDING = "_site"
+#: most buildings a site-wide receiver (the recorder) takes when it is not told which [-]
+MAX_BUILDINGS = 256
 #: kinds whose key is exactly cotwin/<site>/<building>/<kind>
 KINDS = ("measurement", "forecast", "estimate", "command", "truth", "config")
 #: kinds followed by a role: cotwin/<site>/<building>/<kind>/<role>

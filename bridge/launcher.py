@@ -212,6 +212,7 @@ class _Watcher:
 
     def __init__(self, session, site: str, total: int, progress: bool):
         self.latest: dict[str, dict] = {}
+        self.final: set[str] = set()
         self.rejected = 0
         self.total = total
         self.done_slots: dict[str, int] = {}
@@ -235,7 +236,12 @@ class _Watcher:
             self.rejected += 1
             return
         assert isinstance(msg, Diagnostics)
-        self.latest[f"{msg.role}/{msg.building}"] = msg.data
+        name = f"{msg.role}/{msg.building}"
+        if name in self.final and not msg.data.get("final"):
+            return  # a process's closing diagnostics are its last word: nothing older replaces them
+        self.latest[name] = msg.data
+        if msg.data.get("final"):
+            self.final.add(name)
         if msg.role == "twin":
             self.done_slots[msg.building] = msg.slot + 1
             if self.bar is not None:
@@ -286,7 +292,8 @@ def start_helpers(mesh: Mesh, *, site: str, buildings: list[str], record: Path |
     scen = ["--scenario", scenario] if scenario else []
     if record is not None:
         ls, cn = mesh.endpoints()
-        argv = ["record", "--out", str(record)] + (["--serve"] if serve else [])
+        argv = ["record", "--out", str(record), "--buildings", ",".join(buildings),
+                "--summary", str(log_dir / "summary-recorder.json")] + (["--serve"] if serve else [])
         zargs = mesh.argv(ls, cn, site, None)
         procs.append(Proc("recorder", None, argv + zargs, log_dir, verbose))
     for b in buildings:
@@ -470,6 +477,10 @@ def run(opts: RunOptions) -> dict:
         result["diagnostics"] = {k: {"counters": v.get("counters"), "dropped": v.get("dropped")}
                                  for k, v in watcher.latest.items()}
         result["launcher_rejected"] = watcher.rejected
+        rec_summary = log_dir / "summary-recorder.json"
+        if rec_summary.exists():
+            rec = json.loads(rec_summary.read_text())
+            result["recorder"] = {k: rec.get(k) for k in ("messages", "dropped", "dropped_at_exit", "counters")}
         failed = {k: rc for k, rc in rcs.items() if rc not in (0, None)}
         if failed:
             result["failed_processes"] = failed

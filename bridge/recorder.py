@@ -22,7 +22,9 @@ side), then power flows, SOC and price, then the controller's diagnostics and pl
 from __future__ import annotations
 
 import datetime as dt
+import json
 import logging
+import queue
 import threading
 import time
 from pathlib import Path
@@ -32,9 +34,9 @@ import rerun as rr
 import rerun.blueprint as rrb
 import zenoh
 
-from .keys import SITE_BUILDING, Keys, parse_key
+from .keys import MAX_BUILDINGS, SITE_BUILDING, Keys, check_id, parse_key
 from .messages import ConfigMsg, MessageError, decode
-from .session import NodeBase
+from .session import NodeBase, SlotGuard
 
 __all__ = ["run_recorder", "Recorder", "default_recording_path", "build_blueprint", "APPLICATION_ID"]
 
@@ -274,53 +276,122 @@ def _flush_takes_blocking() -> bool:
         return False
 
 
+#: slots a stream may jump ahead before the building's config says how many slots a day holds [slots]
+DEFAULT_WINDOW = 96
+#: after SIGINT/SIGTERM, how long the recorder goes on emptying its queue before it drops the rest [s]
+DRAIN_S = 2.0
+
+
 def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", serve: bool = False, grpc_port: int = 9876,
                  grpc_bind: str = "127.0.0.1", listen=(), connect=(), mode: str | None = "peer",
-                 config_timeout_s: float = 5.0, zenoh_file: str | None = None, secure: str | None = None) -> dict:
-    """Record ``cotwin/<site>/**`` until SIGINT/SIGTERM; returns counts and the path."""
+                 config_timeout_s: float = 5.0, zenoh_file: str | None = None, secure: str | None = None,
+                 buildings: list[str] | None = None, max_buildings: int = MAX_BUILDINGS,
+                 summary: str | Path | None = None, drain_s: float = DRAIN_S) -> dict:
+    """Record ``cotwin/<site>/**`` until SIGINT/SIGTERM; returns counts and the path.
+
+    Only the ``buildings`` named (else the first ``max_buildings`` that show up) are recorded; messages for
+    any other are counted (``ignored_why.unknown_building``), not recorded. Per building and key, slots
+    must go forward (:class:`bridge.session.SlotGuard`) once the building's config is in: replayed, stale
+    and far-future slots are counted and not recorded, gaps counted as lost slots. After a stop signal the
+    queue is emptied for at most ``drain_s`` seconds; what is left is dropped and counted.
+    """
     path = Path(path) if path else default_recording_path()
     if path.suffix != ".rrd":
         raise ValueError(f"a recording path must end in .rrd, got {str(path)!r}")
+    if buildings is not None:
+        buildings = [check_id(b, "building") for b in buildings]
+    if not 1 <= max_buildings <= 100_000:
+        raise ValueError(f"max_buildings must be in 1..100000, got {max_buildings!r}")
     recorder = Recorder(path, serve=serve, grpc_port=grpc_port, grpc_bind=grpc_bind)
     node = NodeBase("recorder", site, SITE_BUILDING, list(listen), list(connect), mode, inbox_size=100_000,
-                    zenoh_file=zenoh_file, secure=secure)
+                    inbox_bytes=512 * 2**20, zenoh_file=zenoh_file, secure=secure)
     node.stop.install()
-    asked: set[str] = set()
+    accepted: set[str] = set(buildings or [])
+    guards: dict[str, SlotGuard] = {}
+    asks: queue.Queue = queue.Queue()
+    stats = {"unknown_buildings": 0, "dropped_at_exit": 0}
+    refused_names: set[str] = set()
 
     def ask_config(prefix: str) -> None:
         info = parse_key(f"{prefix}/config")
         keys = Keys(info.site, info.building)
-        try:
-            for reply in node.session.get(keys.config, consolidation=zenoh.ConsolidationMode.NONE,
-                                          timeout=config_timeout_s):
+        try:  # short queries, so that a stop signal is never kept waiting by a building that does not answer
+            replies = (r for _ in range(max(int(config_timeout_s), 1)) if not node.stop
+                       for r in node.session.get(keys.config, consolidation=zenoh.ConsolidationMode.NONE,
+                                                 timeout=min(config_timeout_s, 1.0)))
+            for reply in replies:
                 if reply.ok is None:
                     continue
                 payload = reply.ok.payload.to_bytes()
                 try:
                     cfg = decode(payload, kind="config", site=info.site, building=info.building)
                 except MessageError as e:
-                    node.counters.reject(f"{prefix}/config", str(e), node.role)
+                    node.counters.reject("config", str(e), node.role)
                     recorder.rejected_payload(keys.config, payload, str(e))
                     continue
                 recorder.config(prefix, payload, cfg)
+                guards[info.building].window = max(86_400 // cfg.slot_s, 1)
                 return
         except Exception as e:  # noqa: BLE001 - a config we cannot get is logged, not fatal
             log.warning("record: no config from %s: %s", keys.config, e)
         asked.discard(prefix)  # try again when the building shows up next
 
+    def config_worker() -> None:  # one thread asks every building in turn (not one thread per building)
+        while True:
+            prefix = asks.get()
+            if prefix is None or node.stop:
+                return
+            ask_config(prefix)
+
+    asked: set[str] = set()
+
+    def admitted(building: str) -> bool:
+        if building in accepted:
+            return True
+        if buildings is None and len(accepted) < max_buildings:
+            accepted.add(building)
+            guards[building] = SlotGuard(DEFAULT_WINDOW)
+            return True
+        if building not in refused_names and len(refused_names) < 64:
+            refused_names.add(building)
+            log.warning("record: messages for building %r refused (%s)", building[:64],
+                        "not configured" if buildings is not None else f"more than {max_buildings} buildings")
+        return False
+
+    for b in accepted:
+        guards[b] = SlotGuard(DEFAULT_WINDOW)
+    worker = threading.Thread(target=config_worker, daemon=True, name="record-config")
     with node:
+        worker.start()
         node.subscribe(f"cotwin/{site}/**")
         def on_token(sample) -> None:
-            recorder.liveliness(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+            info = parse_key(str(sample.key_expr))
+            if info is not None and info.building in accepted:
+                recorder.liveliness(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
 
         live = node.session.liveliness().declare_subscriber(f"cotwin/{site}/**", on_token, history=True)
         t0 = time.perf_counter()
-        while not node.stop or len(node.inbox):
+        t_stop = None
+        while True:
+            if node.stop:
+                t_stop = t_stop or time.perf_counter()
+                if not len(node.inbox) or time.perf_counter() - t_stop > drain_s:
+                    break
             item = node.inbox.get(0.2)
             if item is None:
                 continue
             info = parse_key(item.key)
-            if info is None or info.kind in ("alive", "config"):
+            if info is None or info.building == SITE_BUILDING:  # a wildcard, a foreign key: decode counts it
+                node.decode(item)
+                continue
+            if not admitted(info.building):
+                node.counters.received[info.label] += 1
+                node.counters.ignore(info.label, "unknown_building", node.role, info.building[:64])
+                stats["unknown_buildings"] = len(refused_names)
+                continue
+            if info.kind in ("alive", "config"):  # tokens and config answers never come as puts
+                node.counters.received[info.label] += 1
+                node.counters.ignore(info.label, f"put_on_{info.kind}", node.role)
                 continue
             prefix = f"cotwin/{info.site}/{info.building}"
             zones = recorder.zone_names.get(prefix)  # known once the building's config is in
@@ -329,14 +400,27 @@ def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", serve
             if msg is None:
                 recorder.rejected_payload(item.key, item.payload, node.counters.last_error.get(info.label, "invalid"))
                 continue
+            # slots are held to the run's once the building's config is in (before it, the recorder cannot tell
+            # the plant's messages from near misses: it records every valid one)
+            if slots is not None and node.admit(guards[info.building], info.label, msg,
+                                                lead=info.kind == "measurement",
+                                                same_ok=info.kind == "diagnostics") is None:
+                continue
             recorder.message(item.key, item.payload, msg)
             if info.kind != "diagnostics" and prefix not in asked:
                 asked.add(prefix)
-                threading.Thread(target=ask_config, args=(prefix,), daemon=True).start()
+                asks.put(prefix)
+        stats["dropped_at_exit"] = node.inbox.discard()
+        asks.put(None)
+        worker.join(2.0)
         live.undeclare()
         recorder.close()
     total = sum(recorder.counts.values())
     log.info("record: %d messages in %.1f s into %s", total, time.perf_counter() - t0, path)
-    return {"path": str(path), "messages": total, "counts": dict(recorder.counts), "rejected": dict(recorder.rejected),
-            "dropped": node.inbox.dropped}
-
+    out = {"path": str(path), "messages": total, "counts": dict(recorder.counts), "rejected": dict(recorder.rejected),
+           "dropped": node.inbox.dropped, "counters": node.counters.as_dict(), "buildings": sorted(accepted),
+           **stats}
+    if summary:
+        Path(summary).parent.mkdir(parents=True, exist_ok=True)
+        Path(summary).write_text(json.dumps(out))
+    return out

@@ -26,7 +26,7 @@ from .keys import SITE_BUILDING, Keys, check_id, parse_key
 from .messages import Context, Diagnostics, Message, MessageError, decode, encode, jsonable
 
 __all__ = ["zenoh_config", "zenoh_settings", "read_zenoh_file", "free_port", "loopback_endpoint", "Inbox", "Received",
-           "Counters", "Liveliness",
+           "Counters", "Liveliness", "SlotGuard", "ACCEPTED", "REFUSED",
            "StopFlag", "add_zenoh_args", "zenoh_options", "NodeBase", "DEFAULT_SITE", "DEFAULT_BUILDING"]
 
 log = logging.getLogger("cotwin.bridge")
@@ -157,11 +157,14 @@ class Received:
 
 
 class Inbox:
-    """A bounded queue written by Zenoh callbacks; when full, the oldest item is dropped and counted."""
+    """A bounded queue written by Zenoh callbacks: at most ``maxlen`` items and ``max_bytes`` of payload; when
+    full, the oldest items are dropped and counted (``dropped``)."""
 
-    def __init__(self, maxlen: int = 10_000):
+    def __init__(self, maxlen: int = 10_000, max_bytes: int = 64 * 2**20):
         self._q: collections.deque[Received] = collections.deque()
         self._maxlen = maxlen
+        self._max_bytes = max_bytes
+        self._bytes = 0
         self._cv = threading.Condition()
         self.dropped = 0
 
@@ -170,11 +173,14 @@ class Inbox:
         self.push(item)
 
     def push(self, item) -> None:
+        size = len(getattr(item, "payload", b""))
         with self._cv:
-            if len(self._q) >= self._maxlen:
-                self._q.popleft()
+            while self._q and (len(self._q) >= self._maxlen or self._bytes + size > self._max_bytes):
+                old = self._q.popleft()
+                self._bytes -= len(getattr(old, "payload", b""))
                 self.dropped += 1
             self._q.append(item)
+            self._bytes += size
             self._cv.notify()
 
     def get(self, timeout: float | None) -> Received | None:
@@ -182,7 +188,20 @@ class Inbox:
         with self._cv:
             if not self._q:
                 self._cv.wait(timeout)
-            return self._q.popleft() if self._q else None
+            if not self._q:
+                return None
+            item = self._q.popleft()
+            self._bytes -= len(getattr(item, "payload", b""))
+            return item
+
+    def discard(self) -> int:
+        """Empty the queue, counting what it held as dropped; returns how many."""
+        with self._cv:
+            n = len(self._q)
+            self._q.clear()
+            self._bytes = 0
+            self.dropped += n
+            return n
 
     def wake(self) -> None:
         with self._cv:
@@ -193,12 +212,19 @@ class Inbox:
 
 
 class Counters:
-    """Per-key counts of received, rejected and ignored messages, with the last rejection reason."""
+    """Per-key counts of received, rejected and ignored messages, with the last rejection reason.
+
+    ``rejected``: payloads that did not decode or validate (``last_error`` says why); ``ignored``: valid
+    messages not used -- replayed, stale or far-future slots, late ones, unknown buildings -- with ``why``
+    counting the reasons; ``lost``: slots that never came, seen as gaps in a key's slots.
+    """
 
     def __init__(self):
         self.received: collections.Counter = collections.Counter()
         self.rejected: collections.Counter = collections.Counter()
         self.ignored: collections.Counter = collections.Counter()
+        self.why: collections.Counter = collections.Counter()
+        self.lost: collections.Counter = collections.Counter()
         self.last_error: dict[str, str] = {}
         self._logged: collections.Counter = collections.Counter()
 
@@ -210,9 +236,83 @@ class Counters:
         if n <= 5 or n & (n - 1) == 0:
             log.warning("%s: rejected a message on %s (%d so far): %s", role, label, n, reason)
 
+    def ignore(self, label: str, reason: str, role: str, detail: str = "") -> None:
+        """A valid message not used (``reason``: replayed, stale, future, late, unknown_building, ...)."""
+        self.ignored[label] += 1
+        self.why[reason] += 1
+        n = self.why[reason]
+        if n <= 5 or n & (n - 1) == 0:
+            log.warning("%s: ignored a message on %s (%s, %d so far)%s", role, label, reason, n,
+                        f": {detail}" if detail else "")
+
     def as_dict(self) -> dict:
         return {"received": dict(self.received), "rejected": dict(self.rejected), "ignored": dict(self.ignored),
-                "last_error": dict(self.last_error)}
+                "ignored_why": dict(self.why), "lost_slots": dict(self.lost), "last_error": dict(self.last_error)}
+
+
+#: verdicts of :meth:`SlotGuard.check` that take the message, and those that refuse it
+ACCEPTED = ("first", "next", "gap", "same", "new_run", "jump")
+REFUSED = ("replayed", "stale", "future")
+
+
+class SlotGuard:
+    """Which slots a receiver takes from one building, one stream (key) at a time.
+
+    A stream's slots must go forward: a slot already seen is ``replayed``, an older one ``stale`` (both
+    refused, so that a replayed slot 0 mid-run resets nothing); a slot more than ``window`` ahead of the
+    last one is ``future`` and refused (one message with slot 10^6 must not make every real slot look
+    stale) -- unless the next message of the stream follows it (``candidate + 1``): then it is a real jump.
+    Slots skipped forward are ``lost`` (a gap). A new run is believed when a slot goes back (to 0, or to
+    any slot <= the last) after the plant's liveliness token came back (``epoch``: a restarted plant, a
+    replay) or after the plant's closing measurement (``final``). The ``lead`` stream (the measurement)
+    starts the new run for every stream of the building; the others follow it.
+    """
+
+    def __init__(self, window: int):
+        if window < 1:
+            raise ValueError(f"window must be >= 1 slot, got {window}")
+        self.window = int(window)
+        self.run = 0
+        self.closed = False
+        self._streams: dict[str, list] = {}  # label -> [run, last, epoch, candidate]
+
+    def last(self, label: str) -> int | None:
+        st = self._streams.get(label)
+        return None if st is None or st[0] != self.run else st[1]
+
+    def check(self, label: str, slot: int, epoch: int = 0, *, lead: bool = False, final: bool = False,
+              same_ok: bool = False) -> tuple[str, int]:
+        """The verdict on a message of stream ``label`` for ``slot`` (one of :data:`ACCEPTED` or
+        :data:`REFUSED`) and the number of slots lost before it (a gap). An accepted slot becomes the stream's
+        last; ``lead`` with ``new_run``: every stream of the building starts afresh."""
+        st = self._streams.get(label)
+        if st is None or st[0] != self.run:
+            self._streams[label] = [self.run, slot, epoch, None]
+            return self._taken(lead, final, "first"), 0
+        _, last, seen_epoch, candidate = st
+        if slot <= last:
+            if epoch != seen_epoch or self.closed:
+                if lead:
+                    self.run += 1
+                self._streams[label] = [self.run, slot, epoch, None]
+                return self._taken(lead, final, "new_run"), 0
+            if slot == last:
+                return ("same", 0) if same_ok else ("replayed", 0)
+            return "stale", 0
+        if slot - last > self.window:
+            if candidate is not None and slot == candidate + 1:
+                self._streams[label] = [self.run, slot, epoch, None]
+                return self._taken(lead, final, "jump"), 0
+            st[3] = slot
+            return "future", 0
+        self._streams[label] = [self.run, slot, epoch, None]
+        lost = slot - last - 1
+        return self._taken(lead, final, "gap" if lost else "next"), lost
+
+    def _taken(self, lead: bool, final: bool, verdict: str) -> str:
+        if lead:
+            self.closed = bool(final)
+        return verdict
 
 
 class Liveliness:
@@ -322,6 +422,11 @@ def zenoh_options(args) -> dict:
 _COMPACT = False
 
 
+def compact_codec() -> bool:
+    """Whether this process publishes the compact form (:func:`set_codec`)."""
+    return _COMPACT
+
+
 def set_codec(name: str) -> None:
     """Publish with the ``json`` (plain lists) or ``compact`` (packed arrays) form from now on."""
     global _COMPACT
@@ -346,6 +451,8 @@ class NodeBase:
     mode: str | None = "peer"
     """peer, client or router; None: the configuration file's (else peer)."""
     inbox_size: int = 10_000
+    inbox_bytes: int = 64 * 2**20
+    """Most payload bytes the inbox holds (beyond: the oldest are dropped and counted)."""
     announce_on_enter: bool = True
     """Declare the liveliness token on entry; False: the process calls :meth:`announce` once it is
     ready (peers take the token to mean "ready": the twin starts slot 0 when it sees it)."""
@@ -357,7 +464,7 @@ class NodeBase:
     def __post_init__(self) -> None:
         check_id(self.role, "role")
         self.keys = Keys(self.site, self.building)
-        self.inbox = Inbox(self.inbox_size)
+        self.inbox = Inbox(self.inbox_size, self.inbox_bytes)
         self.counters = Counters()
         self.stop = StopFlag()
         self.stop.watch(self.inbox)
@@ -378,6 +485,9 @@ class NodeBase:
         """Tokens of this building's other processes that vanished, by role."""
         self.plant_done = False
         """The last measurement seen was the plant's closing one (set by the processes that read them)."""
+        self.plant_epochs: collections.Counter = collections.Counter()
+        """How often a plant's liveliness token (twin or replay) appeared, by building: a new epoch means a
+        restarted plant, whose slots may begin again (:class:`SlotGuard`)."""
 
     # -- lifecycle
     def __enter__(self) -> NodeBase:
@@ -433,6 +543,8 @@ class NodeBase:
         link) is a warning, and counted (``lost`` in diagnostics); the plant's after its closing measurement is
         not. A process never exits because another one is gone: it waits for it (or goes on without it)."""
         info = parse_key(key)
+        if info is not None and alive and info.role in PLANT_ROLES:
+            self.plant_epochs[info.building] += 1
         if info is None or info.building != self.building or info.role == self.role:
             log.info("%s: %s %s", self.role, key, "alive" if alive else "gone")
         elif not alive:
@@ -496,6 +608,20 @@ class NodeBase:
         except MessageError as e:
             self.counters.reject(label, str(e), self.role)
             return None
+
+    def admit(self, guard: SlotGuard, label: str, msg: Message, *, lead: bool = False,
+              same_ok: bool = False) -> str | None:
+        """The :class:`SlotGuard` verdict on a decoded message, or None if refused (counted in
+        ``counters.ignored`` with the reason; a gap is counted in ``counters.lost``)."""
+        verdict, lost = guard.check(label, msg.slot, self.plant_epochs[msg.building], lead=lead,
+                                    final=bool(getattr(msg, "final", False)), same_ok=same_ok)
+        if verdict in REFUSED:
+            self.counters.ignore(label, verdict, self.role, f"slot {msg.slot} of {msg.building}, the last taken "
+                                                            f"{guard.last(label)}")
+            return None
+        if lost:
+            self.counters.lost[label] += lost
+        return verdict
 
     def _context(self, building: str, n_zones, slots, horizon) -> Context:
         key = (building, n_zones, slots, horizon)

@@ -231,7 +231,8 @@ class _Twin:
                 continue
             if msg.slot != index:
                 self.stale_commands += 1
-                node.counters.ignored["command"] += 1
+                node.counters.ignore("command", "stale" if msg.slot < index else "future", node.role,
+                                     f"slot {msg.slot} while slot {index} runs")
                 continue
             return msg, item.t_wall
         return None, None
@@ -242,7 +243,7 @@ class _Twin:
             item = self.node.inbox.get(0)
             if item is not None and self.node.decode(item, "command") is not None:
                 self.stale_commands += 1
-                self.node.counters.ignored["command"] += 1
+                self.node.counters.ignore("command", "stale", self.node.role, "after its slot")
 
     def run(self) -> dict:
         opts, node, sim = self.opts, self.node, self.sim

@@ -1,0 +1,189 @@
+"""Replayed, stale and far-future slots, bounded state and prompt shutdown (issue 12, items 3 and 4).
+
+The unit tests hold :class:`bridge.session.SlotGuard` and :class:`bridge.session.Inbox` to their rules;
+the live tests attack real processes over real Zenoh on loopback: a peer that replays what the plant
+said (slot 0 mid-run, older slots, the current slot again) and sends far-future slots, and a recorder
+flooded with made-up buildings that must stay bounded and stop on SIGINT within seconds.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+import time
+
+import pytest
+from live_helpers import end, spawn
+
+from bridge.messages import Measurement, encode, header_for
+from bridge.session import ACCEPTED, REFUSED, Inbox, Received, SlotGuard, loopback_endpoint, zenoh_config
+
+
+# ---------------------------------------------------------------------------------------------
+# SlotGuard
+def _take(guard: SlotGuard, slots, label="measurement", epoch=0, **kw) -> list[str]:
+    return [guard.check(label, k, epoch, lead=label == "measurement", **kw)[0] for k in slots]
+
+
+def test_slots_go_forward_and_a_gap_is_counted_as_lost():
+    g = SlotGuard(48)
+    assert _take(g, [0, 1, 2]) == ["first", "next", "next"]
+    assert g.check("measurement", 6, 0, lead=True) == ("gap", 3)
+    assert g.last("measurement") == 6
+
+
+def test_a_replayed_or_stale_slot_is_refused_and_slot_0_mid_run_resets_nothing():
+    g = SlotGuard(48)
+    _take(g, range(20))
+    assert _take(g, [19, 5, 0]) == ["replayed", "stale", "stale"]
+    assert g.last("measurement") == 19 and g.run == 0
+    assert _take(g, [20]) == ["next"]
+
+
+def test_a_far_future_slot_is_refused_and_does_not_silence_the_stream():
+    g = SlotGuard(48)
+    _take(g, range(10))
+    assert _take(g, [10**6, 10, 11]) == ["future", "next", "next"]  # the real slots go on
+    assert _take(g, [59 + 1]) == ["future"]                          # 49 ahead of 11: beyond the window
+    assert _take(g, [58, 500, 700]) == ["gap", "future", "future"]  # within it (a gap); two lone far slots
+    assert _take(g, [701]) == ["jump"]                               # ... confirmed by the next one
+    assert g.last("measurement") == 701
+
+
+def test_a_new_run_needs_the_plant_token_back_or_the_closing_measurement():
+    g = SlotGuard(48)
+    _take(g, range(30), epoch=1)
+    assert _take(g, [0], epoch=1) == ["stale"]       # same plant, same run: a replay
+    assert _take(g, [0], epoch=2) == ["new_run"]     # the plant's token came back: a restarted plant
+    assert g.run == 1 and _take(g, [1, 2], epoch=2) == ["next", "next"]
+    _take(g, range(3, 48), epoch=2)
+    assert g.check("measurement", 48, 2, lead=True, final=True)[0] == "next"
+    assert _take(g, [0], epoch=2) == ["new_run"]     # after the closing measurement: a replay or a new run
+
+
+def test_the_measurement_starts_the_new_run_for_every_stream():
+    g = SlotGuard(48)
+    for k in range(10):
+        _take(g, [k])
+        _take(g, [k], label="forecast")
+        _take(g, [k], label="estimate")
+    assert _take(g, [0], label="forecast", epoch=1) == ["new_run"]  # the new run's forecast comes first
+    assert _take(g, [0], epoch=1) == ["new_run"]
+    assert _take(g, [0], label="estimate", epoch=1) == ["first"]    # the old run's estimates are void
+    assert _take(g, [1], label="forecast", epoch=1) == ["first"]
+
+
+def test_diagnostics_may_repeat_their_slot():
+    g = SlotGuard(48)
+    assert _take(g, [3, 3], label="diagnostics/twin", same_ok=True) == ["first", "same"]
+    assert _take(g, [2], label="diagnostics/twin", same_ok=True) == ["stale"]
+    assert set(ACCEPTED).isdisjoint(REFUSED)
+    with pytest.raises(ValueError, match="window must be >= 1 slot, got 0"):
+        SlotGuard(0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Inbox
+def test_the_inbox_is_bounded_in_items_and_bytes_and_counts_what_it_drops():
+    box = Inbox(maxlen=5, max_bytes=1000)
+    for i in range(8):
+        box.push(Received("k", bytes(10), float(i)))
+    assert len(box) == 5 and box.dropped == 3 and box.get(0).t_wall == 3.0
+    for i in range(3):
+        box.push(Received("k", bytes(400), 10.0 + i))  # 1200 bytes: the oldest go until it fits
+    assert box.dropped == 3 + 4 + 1 and len(box) == 2
+    assert box.discard() == 2 and box.dropped == 10 and box.get(0) is None
+
+
+# ---------------------------------------------------------------------------------------------
+# live: a recorder flooded with made-up buildings stays bounded and stops on SIGINT
+def _threads(pid: int) -> int:
+    with open(f"/proc/{pid}/status") as f:
+        return int(next(line for line in f if line.startswith("Threads:")).split()[1])
+
+
+def _measurement(building: str, slot: int) -> bytes:
+    day = __import__("datetime").date(2024, 5, 20)
+    hdr = header_for("kolkata", building, day, slot % 48, slot, 1800, day)
+    return encode(Measurement(**hdr, zone_temperature_c=[25.0] * 7, outdoor_temperature_c=30.0, soc=0.5,
+                              dg_power_kw=0.0, price_rs_per_kwh=5.0, sell_price_rs_per_kwh=1.0, grid_available=True,
+                              comfort_lower_c=21.0, comfort_upper_c=25.0, occupied=True))
+
+
+@pytest.mark.timeout(180)
+def test_a_flooded_recorder_keeps_to_its_buildings_and_stops_on_sigint_within_seconds(tmp_path):
+    ep_rec, ep_me = loopback_endpoint(), loopback_endpoint()
+    summary = tmp_path / "summary.json"
+    rec = spawn("record", "--out", str(tmp_path / "flood.rrd"), "--max-buildings", "4", "--summary", str(summary),
+                "--listen", ep_rec, "--connect", ep_me, log=tmp_path / "recorder.log")
+    import zenoh
+
+    sent = {"fake": 0, "b1": 0}
+    try:
+        with zenoh.open(zenoh_config([ep_me], [ep_rec])) as session:
+            assert _wait(lambda: any(True for _ in session.liveliness().get("cotwin/kolkata/*/alive/recorder",
+                                                                           timeout=1.0)), 120)
+            first = _measurement("b1", 1)
+            session.put("cotwin/kolkata/b1/measurement", first)  # b1 first: one of the four buildings kept
+            sent["b1"] += 1
+            time.sleep(1.0)
+            threads0 = _threads(rec.pid)
+            stop = threading.Event()
+
+            def flood():
+                i = 0
+                while not stop.is_set():
+                    for _ in range(200):
+                        b = f"fake{i}"
+                        session.put(f"cotwin/kolkata/{b}/measurement", _measurement(b, 1))
+                        sent["fake"] += 1
+                        i += 1
+                    stop.wait(0.01)
+
+            thread = threading.Thread(target=flood, daemon=True)
+            thread.start()
+            time.sleep(6.0)
+            threads_flooded = _threads(rec.pid)
+            rss_mb = _rss_mb(rec.pid)
+            t0 = time.monotonic()
+            rec.send_signal(signal.SIGINT)  # while the flood goes on
+            rec.wait(30)
+            took = time.monotonic() - t0
+            stop.set()
+            thread.join(5)
+    finally:
+        end(rec)
+    assert rec.returncode == 0, (tmp_path / "recorder.log").read_text()[-3000:]
+    assert took < 5.0, took
+    out = json.loads(summary.read_text())
+    c = out["counters"]
+    assert out["buildings"] == ["b1", "fake0", "fake1", "fake2"], out["buildings"]
+    assert out["messages"] == 4  # one measurement of each building it keeps
+    assert threads_flooded <= threads0 + 16, (threads0, threads_flooded)  # no thread per building (5000+ met)
+    assert rss_mb < 1500, rss_mb
+    assert sent["fake"] > 5000
+    received = c["received"]["measurement"]
+    assert received + out["dropped"] <= sent["fake"] + sent["b1"] and received > 5000
+    # every measurement it received is accounted for: recorded, refused for its building, or a repeated slot
+    why = c["ignored_why"]
+    assert received == 4 + c["ignored"]["measurement"] + c["rejected"].get("measurement", 0), c
+    assert why["unknown_building"] == c["ignored"]["measurement"] > 5000, c
+
+
+def _rss_mb(pid: int) -> float:
+    with open(f"/proc/{pid}/status") as f:
+        return int(next(line for line in f if line.startswith("VmRSS:")).split()[1]) / 1024
+
+
+def _wait(pred, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            if pred():
+                return True
+        except Exception:  # noqa: BLE001 - not up yet
+            pass
+        time.sleep(0.2)
+    return False
+
