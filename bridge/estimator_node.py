@@ -60,7 +60,7 @@ def fetch_scenario(node: NodeBase, timeout_s: float) -> tuple[Scenario, ConfigMs
                 node.horizon = cfg.horizon
                 return sc, cfg
             except ValueError as e:  # MessageError or a scenario that does not build
-                node.counters.reject("config", str(e), node.role)
+                node.counters.reject("config_reply", str(e), node.role)
                 last_error = str(e)
         node.stop.wait(0.1)
     raise ValueError(f"no valid config from {node.keys.config} within {timeout_s:.0f} s ({last_error}); "

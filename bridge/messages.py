@@ -838,7 +838,7 @@ def _reason(payload, data, exc, want, ctx) -> str:
 def decode(payload: bytes | bytearray | memoryview | str, *, kind: str | None = None, n_zones: int | None = None,
            site: str | None = None, building: str | None = None, horizon: int | None = None,
            slots: int | None = None, buildings=None, context: Context | None = None,
-           legacy: bool = False) -> Message:
+           legacy: bool = False, explain: bool = True) -> Message:
     """Parse and validate one payload; raises :class:`MessageError` (and nothing else) when it does not fit.
 
     Parameters
@@ -847,6 +847,8 @@ def decode(payload: bytes | bytearray | memoryview | str, *, kind: str | None = 
     n_zones, horizon, slots, site, building, buildings : what the receiver knows (see :class:`Context`);
         ``context`` gives them at once (keywords given here override it).
     legacy : also read schema 1 (recordings of cotwin 0.1), upgraded to schema 2 on the way.
+    explain : name the field and the value in the error (the payload is read again, in Python: ~2 ms for a
+        forecast); False: msgspec's own words (the field's path and the rule), for a receiver under a flood.
     """
     ctx = context or Context()
     if n_zones is not None or site is not None or building is not None or horizon is not None or \
@@ -862,6 +864,8 @@ def decode(payload: bytes | bytearray | memoryview | str, *, kind: str | None = 
     try:
         msg = decoder.decode(payload)
     except msgspec.ValidationError as e:
+        if not explain and not legacy:
+            raise MessageError(f"invalid {kind or 'message'}: {str(e)[:200]}") from None
         data = read_loosely(payload)
         if legacy and isinstance(data, dict) and data.get("schema") in LEGACY_SCHEMAS:
             msg = _upgrade(data, kind)

@@ -21,6 +21,7 @@ side), then power flows, SOC and price, then the controller's diagnostics and pl
 
 from __future__ import annotations
 
+import collections
 import datetime as dt
 import json
 import logging
@@ -36,7 +37,7 @@ import zenoh
 
 from .keys import MAX_BUILDINGS, SITE_BUILDING, Keys, check_id, parse_key
 from .messages import ConfigMsg, MessageError, decode
-from .session import NodeBase, SlotGuard
+from .session import PLANT_ROLES, NodeBase, SlotGuard
 
 __all__ = ["run_recorder", "Recorder", "default_recording_path", "build_blueprint", "APPLICATION_ID"]
 
@@ -280,19 +281,26 @@ def _flush_takes_blocking() -> bool:
 DEFAULT_WINDOW = 96
 #: after SIGINT/SIGTERM, how long the recorder goes on emptying its queue before it drops the rest [s]
 DRAIN_S = 2.0
+#: how long a building's messages wait for its config (then they are recorded unchecked against the run) [s]
+CONFIG_WAIT_S = 30.0
+#: most messages of one building held while its config is asked for [-]
+HOLD_MAX = 20_000
 
 
 def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", serve: bool = False, grpc_port: int = 9876,
                  grpc_bind: str = "127.0.0.1", listen=(), connect=(), mode: str | None = "peer",
                  config_timeout_s: float = 5.0, zenoh_file: str | None = None, secure: str | None = None,
                  buildings: list[str] | None = None, max_buildings: int = MAX_BUILDINGS,
-                 summary: str | Path | None = None, drain_s: float = DRAIN_S) -> dict:
+                 summary: str | Path | None = None, drain_s: float = DRAIN_S,
+                 config_wait_s: float = CONFIG_WAIT_S) -> dict:
     """Record ``cotwin/<site>/**`` until SIGINT/SIGTERM; returns counts and the path.
 
     Only the ``buildings`` named (else the first ``max_buildings`` that show up) are recorded; messages for
-    any other are counted (``ignored_why.unknown_building``), not recorded. Per building and key, slots
-    must go forward (:class:`bridge.session.SlotGuard`) once the building's config is in: replayed, stale
-    and far-future slots are counted and not recorded, gaps counted as lost slots. After a stop signal the
+    any other are counted (``ignored_why.unknown_building``), not recorded. A building's messages wait
+    (at most ``config_wait_s``, :data:`HOLD_MAX` of them) until its config is in, so that they are checked
+    against its zones, horizon and run. Per building and key, slots must go forward
+    (:class:`bridge.session.SlotGuard`): replayed, stale and far-future slots are counted and not recorded,
+    gaps counted as lost slots. After a stop signal the
     queue is emptied for at most ``drain_s`` seconds; what is left is dropped and counted.
     """
     path = Path(path) if path else default_recording_path()
@@ -312,38 +320,52 @@ def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", serve
     stats = {"unknown_buildings": 0, "dropped_at_exit": 0}
     refused_names: set[str] = set()
 
-    def ask_config(prefix: str) -> None:
+    held: dict[str, collections.deque] = {}    # building -> its messages until its config is in
+    held_since: dict[str, float] = {}
+    no_config: set[str] = set()                # buildings that gave no config within config_wait_s
+
+    def ask_config(prefix: str) -> bool:
+        """One short query for a building's config; True once a valid answer is in."""
         info = parse_key(f"{prefix}/config")
         keys = Keys(info.site, info.building)
-        try:  # short queries, so that a stop signal is never kept waiting by a building that does not answer
-            replies = (r for _ in range(max(int(config_timeout_s), 1)) if not node.stop
-                       for r in node.session.get(keys.config, consolidation=zenoh.ConsolidationMode.NONE,
-                                                 timeout=min(config_timeout_s, 1.0)))
-            for reply in replies:
+        try:
+            for reply in node.session.get(keys.config, consolidation=zenoh.ConsolidationMode.NONE,
+                                          timeout=min(config_timeout_s, 1.0)):
                 if reply.ok is None:
                     continue
                 payload = reply.ok.payload.to_bytes()
                 try:
                     cfg = decode(payload, kind="config", site=info.site, building=info.building)
                 except MessageError as e:
-                    node.counters.reject("config", str(e), node.role)
+                    node.counters.reject("config_reply", str(e), node.role)
                     recorder.rejected_payload(keys.config, payload, str(e))
                     continue
-                recorder.config(prefix, payload, cfg)
                 guards[info.building].window = max(86_400 // cfg.slot_s, 1)
-                return
+                recorder.config(prefix, payload, cfg)
+                log.info("record: config of %s in (%s, %d slots)", prefix, cfg.scenario, recorder.runs[prefix][0])
+                return True
         except Exception as e:  # noqa: BLE001 - a config we cannot get is logged, not fatal
             log.warning("record: no config from %s: %s", keys.config, e)
-        asked.discard(prefix)  # try again when the building shows up next
+        return False
 
-    def config_worker() -> None:  # one thread asks every building in turn (not one thread per building)
+    def config_worker() -> None:
+        """One thread asks every building, in turn, until each answers or its time is up (not one thread
+        per building: a flood of made-up buildings must not make thousands)."""
         while True:
-            prefix = asks.get()
+            prefix, deadline = asks.get()
             if prefix is None or node.stop:
                 return
-            ask_config(prefix)
+            if not ask_config(prefix) and time.monotonic() < deadline:
+                if asks.empty():
+                    node.stop.wait(0.25)
+                asks.put((prefix, deadline))
 
     asked: set[str] = set()
+
+    def ask(building: str) -> None:
+        if building not in asked:
+            asked.add(building)
+            asks.put((f"cotwin/{site}/{building}", time.monotonic() + config_wait_s))
 
     def admitted(building: str) -> bool:
         if building in accepted:
@@ -358,16 +380,37 @@ def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", serve
                         "not configured" if buildings is not None else f"more than {max_buildings} buildings")
         return False
 
+    def handle(item, info) -> None:
+        prefix = f"cotwin/{info.site}/{info.building}"
+        zones = recorder.zone_names.get(prefix)  # known once the building's config is in
+        slots, horizon = recorder.runs.get(prefix, (None, None))
+        msg = node.decode(item, n_zones=len(zones) if zones else None, slots=slots, horizon=horizon)
+        if msg is None:
+            recorder.rejected_payload(item.key, item.payload, node.counters.last_error.get(info.label, "invalid"))
+            return
+        if node.admit(guards[info.building], info.label, msg, lead=info.kind == "measurement",
+                      same_ok=info.kind == "diagnostics") is None:
+            return
+        recorder.message(item.key, item.payload, msg)
+
+    def release(building: str) -> None:
+        for it in held.pop(building, ()):
+            handle(it, parse_key(it.key))
+        held_since.pop(building, None)
+
     for b in accepted:
         guards[b] = SlotGuard(DEFAULT_WINDOW)
     worker = threading.Thread(target=config_worker, daemon=True, name="record-config")
     with node:
         worker.start()
         node.subscribe(f"cotwin/{site}/**")
+
         def on_token(sample) -> None:
             info = parse_key(str(sample.key_expr))
             if info is not None and info.building in accepted:
                 recorder.liveliness(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+                if info.role in PLANT_ROLES and sample.kind == zenoh.SampleKind.PUT:
+                    ask(info.building)  # the plant is up: its config can be asked before its first message
 
         live = node.session.liveliness().declare_subscriber(f"cotwin/{site}/**", on_token, history=True)
         t0 = time.perf_counter()
@@ -375,8 +418,16 @@ def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", serve
         while True:
             if node.stop:
                 t_stop = t_stop or time.perf_counter()
-                if not len(node.inbox) or time.perf_counter() - t_stop > drain_s:
+                if (not len(node.inbox) and not held) or time.perf_counter() - t_stop > drain_s:
                     break
+            for b in list(held):  # a building's held messages go on once its config is in (or will not come)
+                if f"cotwin/{site}/{b}" in recorder.runs or node.stop or \
+                        time.monotonic() - held_since[b] > config_wait_s:
+                    if f"cotwin/{site}/{b}" not in recorder.runs:
+                        no_config.add(b)
+                        log.warning("record: no config from %s within %.0f s: recording its messages unchecked "
+                                    "against the run", b, config_wait_s)
+                    release(b)
             item = node.inbox.get(0.2)
             if item is None:
                 continue
@@ -393,25 +444,23 @@ def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", serve
                 node.counters.received[info.label] += 1
                 node.counters.ignore(info.label, f"put_on_{info.kind}", node.role)
                 continue
-            prefix = f"cotwin/{info.site}/{info.building}"
-            zones = recorder.zone_names.get(prefix)  # known once the building's config is in
-            slots, horizon = recorder.runs.get(prefix, (None, None))
-            msg = node.decode(item, n_zones=len(zones) if zones else None, slots=slots, horizon=horizon)
-            if msg is None:
-                recorder.rejected_payload(item.key, item.payload, node.counters.last_error.get(info.label, "invalid"))
+            b = info.building
+            if f"cotwin/{site}/{b}" not in recorder.runs and b not in no_config:
+                # before its config the recorder cannot tell the plant's messages from near misses (zones,
+                # horizon, slots of the run unknown): they wait for it, a bounded backlog
+                ask(b)
+                q = held.setdefault(b, collections.deque())
+                held_since.setdefault(b, time.monotonic())
+                if len(q) >= HOLD_MAX:
+                    q.popleft()
+                    node.counters.ignore(info.label, "over_capacity", node.role, f"{b}: waiting for its config")
+                q.append(item)
                 continue
-            # slots are held to the run's once the building's config is in (before it, the recorder cannot tell
-            # the plant's messages from near misses: it records every valid one)
-            if slots is not None and node.admit(guards[info.building], info.label, msg,
-                                                lead=info.kind == "measurement",
-                                                same_ok=info.kind == "diagnostics") is None:
-                continue
-            recorder.message(item.key, item.payload, msg)
-            if info.kind != "diagnostics" and prefix not in asked:
-                asked.add(prefix)
-                asks.put(prefix)
-        stats["dropped_at_exit"] = node.inbox.discard()
-        asks.put(None)
+            handle(item, info)
+        stats["dropped_at_exit"] = sum(len(held.pop(b)) for b in list(held))  # the drain's time ran out
+        stats["no_config"] = sorted(no_config)
+        stats["dropped_at_exit"] += node.inbox.discard()
+        asks.put((None, 0.0))
         worker.join(2.0)
         live.undeclare()
         recorder.close()

@@ -264,7 +264,8 @@ class SlotGuard:
     stale) -- unless the next message of the stream follows it (``candidate + 1``): then it is a real jump.
     Slots skipped forward are ``lost`` (a gap). A new run is believed when a slot goes back (to 0, or to
     any slot <= the last) after the plant's liveliness token came back (``epoch``: a restarted plant, a
-    replay) or after the plant's closing measurement (``final``). The ``lead`` stream (the measurement)
+    replay), or when slot 0 follows the plant's closing measurement (``final``; the closing measurement
+    itself again is a replay). The ``lead`` stream (the measurement)
     starts the new run for every stream of the building; the others follow it.
     """
 
@@ -291,7 +292,7 @@ class SlotGuard:
             return self._taken(lead, final, "first"), 0
         _, last, seen_epoch, candidate = st
         if slot <= last:
-            if epoch != seen_epoch or self.closed:
+            if epoch != seen_epoch or (self.closed and slot == 0 < last):
                 if lead:
                     self.run += 1
                 self._streams[label] = [self.run, slot, epoch, None]
@@ -326,8 +327,11 @@ class Liveliness:
 
     def _cb(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
+        alive = sample.kind == zenoh.SampleKind.PUT
         with self._lock:
-            if sample.kind == zenoh.SampleKind.PUT:
+            if (key in self._alive) == alive:
+                return  # the same news again (a token heard over a second route): not a change
+            if alive:
                 self._alive.add(key)
             else:
                 self._alive.discard(key)
@@ -603,8 +607,9 @@ class NodeBase:
         label = info.label
         self.counters.received[label] += 1
         ctx = self._context(info.building, n_zones or self.n_zones, slots or self.slots, horizon or self.horizon)
+        n = self.counters.rejected[label] + 1  # the rejections that are logged get the full explanation
         try:
-            return decode(item.payload, kind=kind or info.kind, context=ctx)
+            return decode(item.payload, kind=kind or info.kind, context=ctx, explain=n <= 5 or n & (n - 1) == 0)
         except MessageError as e:
             self.counters.reject(label, str(e), self.role)
             return None

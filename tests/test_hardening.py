@@ -59,7 +59,8 @@ def test_a_new_run_needs_the_plant_token_back_or_the_closing_measurement():
     assert g.run == 1 and _take(g, [1, 2], epoch=2) == ["next", "next"]
     _take(g, range(3, 48), epoch=2)
     assert g.check("measurement", 48, 2, lead=True, final=True)[0] == "next"
-    assert _take(g, [0], epoch=2) == ["new_run"]     # after the closing measurement: a replay or a new run
+    assert _take(g, [48, 20], epoch=2) == ["replayed", "stale"]  # the closing measurement again; an old slot
+    assert _take(g, [0], epoch=2) == ["new_run"]     # slot 0 after the closing measurement: a new run (a replay)
 
 
 def test_the_measurement_starts_the_new_run_for_every_stream():
