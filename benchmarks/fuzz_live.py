@@ -27,7 +27,11 @@
    the deviation of the fuzzed run's KPIs from the clean run's. A table, then one JSON line whose keys
    carry their units.
 
-    python benchmarks/fuzz_live.py [--payloads 100000] [--days 1] [--rate 3000] [--json]
+    python benchmarks/fuzz_live.py [--payloads 100000] [--days 1] [--rate 3000] [--clock realtime --speed 1200]
+                                   [--json]
+
+A lockstep run of the rule controller takes ~10 ms a slot here: for 10^5 payloads at a few thousand a
+second, run on the realtime clock (``--speed 1200``: 1.5 s a 30-minute slot, 72 s a day).
 """
 
 from __future__ import annotations
@@ -439,7 +443,8 @@ def _run(opts, fuzz_ep: str | None, templates: Templates, tmp: Path, tag: str) -
 
     ro = RunOptions(scenario=opts.scenario, controller=opts.controller, estimator=opts.estimator, days=opts.days,
                     seed=opts.seed, record=str(tmp / f"{tag}.rrd"), log_dir=str(tmp / f"logs-{tag}"),
-                    connect=[fuzz_ep] if fuzz_ep else [], timeout_s=opts.timeout, verbose=True)
+                    connect=[fuzz_ep] if fuzz_ep else [], timeout_s=opts.timeout, verbose=True, clock=opts.clock,
+                    speed=opts.speed)
     if fuzz_ep is None:  # a watcher peer that keeps the clean run's messages as templates
         ep = __import__("bridge.session", fromlist=["loopback_endpoint"]).loopback_endpoint()
         ro.connect = [ep]
@@ -509,6 +514,7 @@ def fuzz(opts) -> dict:
     fb0 = len(clean.get("buildings", {}).get(BUILDING, {}).get("fallback_slots", []))
     return {
         "scenario": opts.scenario, "controller": clean.get("controller"), "estimator": opts.estimator,
+        "clock": opts.clock, "speed": opts.speed,
         "days": opts.days, "slots": slots, "payloads_asked": opts.payloads, "payloads_sent": sent_total,
         "stayed_valid_not_sent": fz.stayed_valid, "config_replies_sent": fz.replies, "classes": dict(fz.classes),
         "sent_by_key": dict(fz.sent), "fuzz_stopped_at_slot": fz.done_at_slot,
@@ -532,7 +538,8 @@ def fuzz(opts) -> dict:
 
 def format_report(r: dict) -> str:
     lines = [f"fuzz_live: {r['scenario']}, controller {r['controller']}, estimator {r['estimator']}, "
-             f"{r['days']} day(s) ({r['slots']} slots); {r['payloads_sent']} payloads sent of {r['payloads_asked']} "
+             f"{r['days']} day(s) ({r['slots']} slots, clock {r['clock']}"
+             f"{'' if r['clock'] == 'lockstep' else ' x' + format(r['speed'], 'g')}); {r['payloads_sent']} payloads sent of {r['payloads_asked']} "
              f"asked, over {r['firing_s']:.0f} s ({r['rate_per_s']:.0f}/s; stopped at slot "
              f"{r['fuzz_stopped_at_slot']}); "
              f"runs: clean {r['clean_s']:.0f} s, fuzzed {r['fuzzed_s']:.0f} s (with start-up)",
@@ -580,6 +587,9 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--rate", type=float, default=3000.0, help="most payloads a second")
     p.add_argument("--timeout", type=float, default=30.0, help="the twin's wait for a command [s]")
+    p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep",
+                   help="the twin's clock; realtime with --speed gives the fuzzer a run of known length")
+    p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second (realtime)")
     p.add_argument("--json", action="store_true", help="print the full report as JSON instead of the table")
     args = p.parse_args(argv)
     if args.payloads < 1:

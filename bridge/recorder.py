@@ -456,6 +456,8 @@ def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", serve
                     node.counters.ignore(info.label, "over_capacity", node.role, f"{b}: waiting for its config")
                 q.append(item)
                 continue
+            if b in held:  # its config came in a moment ago: what waited goes first, in order
+                release(b)
             handle(item, info)
         stats["dropped_at_exit"] = sum(len(held.pop(b)) for b in list(held))  # the drain's time ran out
         stats["no_config"] = sorted(no_config)

@@ -42,13 +42,15 @@ def test_a_replayed_or_stale_slot_is_refused_and_slot_0_mid_run_resets_nothing()
 
 
 def test_a_far_future_slot_is_refused_and_does_not_silence_the_stream():
-    g = SlotGuard(48)
-    _take(g, range(10))
-    assert _take(g, [10**6, 10, 11]) == ["future", "next", "next"]  # the real slots go on
-    assert _take(g, [59 + 1]) == ["future"]                          # 49 ahead of 11: beyond the window
-    assert _take(g, [58, 500, 700]) == ["gap", "future", "future"]  # within it (a gap); two lone far slots
-    assert _take(g, [701]) == ["jump"]                               # ... confirmed by the next one
-    assert g.last("measurement") == 701
+    g = SlotGuard(48, silence_s=10.0)
+    _take(g, range(10), now=0.0)
+    assert _take(g, [10**6, 10, 11], now=1.0) == ["future", "next", "next"]  # the real slots go on
+    assert _take(g, [59 + 1], now=1.0) == ["future"]                         # 49 ahead of 11: beyond the window
+    assert _take(g, [58, 500, 700], now=2.0) == ["gap", "future", "future"]  # within it (a gap); far slots
+    assert _take(g, [701, 702, 703], now=5.0) == ["future"] * 3  # consecutive, but the stream is not silent
+    assert _take(g, [59], now=6.0) == ["next"]
+    assert _take(g, [900, 901], now=16.5) == ["future", "jump"]  # silent for 10 s, then two in a row: a jump
+    assert g.last("measurement") == 901
 
 
 def test_a_new_run_needs_the_plant_token_back_or_the_closing_measurement():
@@ -188,3 +190,88 @@ def _wait(pred, timeout: float) -> bool:
         time.sleep(0.2)
     return False
 
+
+
+# ---------------------------------------------------------------------------------------------
+# live: a peer replays what the plant says (slot 0 mid-run, the same slot again) and moves it far ahead
+@pytest.mark.slow
+@pytest.mark.timeout(420)
+def test_replayed_stale_and_far_future_slots_reset_nothing_silence_nothing_and_are_counted(tmp_path):
+    import queue
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import numpy as np
+    import zenoh
+
+    from bridge.cli import run_simulate
+
+    ep = loopback_endpoint()
+    first: dict[str, bytes] = {}
+    sent = {"replayed_0": 0, "duplicate": 0, "future": 0}
+    todo: queue.Queue = queue.Queue()
+    with zenoh.open(zenoh_config([ep], [])) as session:
+        def on(sample):
+            todo.put((str(sample.key_expr), sample.payload.to_bytes()))
+
+        subs = [session.declare_subscriber(f"cotwin/kolkata/b1/{k}", on, allowed_origin=zenoh.Locality.REMOTE)
+                for k in ("measurement", "forecast")]
+        stop = threading.Event()
+
+        def attack():
+            while not stop.is_set():
+                try:
+                    key, payload = todo.get(timeout=0.2)
+                except queue.Empty:
+                    continue
+                obj = json.loads(payload)
+                kind, k = key.rsplit("/", 1)[-1], obj["slot"]
+                first.setdefault(kind, payload)
+                if k < 3 or obj.get("final"):
+                    continue
+                session.put(key, first[kind])            # slot 0 again, mid-run
+                session.put(key, payload)                # this slot again
+                sent["replayed_0"] += 1
+                sent["duplicate"] += 1
+                if k + 60 < 96:                           # far ahead, yet within the run's 96 slots
+                    session.put(key, json.dumps(dict(obj, slot=k + 60)).encode())
+                    sent["future"] += 1
+
+        thread = threading.Thread(target=attack, daemon=True)
+        thread.start()
+        try:
+            out = subprocess.run([sys.executable, "-m", "bridge.cli", "run", "--scenario", "kolkata-summer",
+                                  "--controller", "rule", "--estimator", "passthrough", "--no-sensor-noise",
+                                  "--days", "2", "--record", str(tmp_path / "attack.rrd"), "--connect", ep, "--json",
+                                  "--log-dir", str(tmp_path / "logs")], capture_output=True, text=True, timeout=400,
+                                 cwd=Path(__file__).resolve().parents[1])
+        finally:
+            stop.set()
+            thread.join(5)
+            for s in subs:
+                s.undeclare()
+    assert out.returncode == 0, out.stderr[-3000:]
+    r = json.loads(out.stdout)
+    assert r["complete"] and r["buildings"]["b1"]["fallback_slots"] == [], r["buildings"]["b1"]["fallback_slots"]
+    _, kpis = run_simulate("kolkata-summer", "rule", days=2, seed=0)
+    for k, v in kpis.items():  # nothing the attacker said was applied: the KPIs of the simulation
+        np.testing.assert_allclose(r["kpis"][k], v, rtol=1e-12, atol=1e-12, err_msg=k)
+    assert sent["replayed_0"] > 150 and sent["future"] > 40, sent
+    d = r["diagnostics"]
+    ctl, est = d["controller/b1"], d["estimator/b1"]
+    assert ctl["resets"] == 0 and ctl["commands"] == 96, ctl        # no reset, every slot commanded
+    assert est["estimates"] == 97 and est["gaps"] == 0, est
+    for node in (ctl, est, r["recorder"]):
+        why = node["counters"]["ignored_why"]
+        # each measurement and forecast replayed (slot 0 and the current slot) and moved ahead: all refused
+        assert why.get("stale", 0) + why.get("replayed", 0) >= sent["replayed_0"] + sent["duplicate"], why
+        assert why.get("future", 0) >= sent["future"], why
+    rec = inspect_messages(tmp_path / "attack.rrd")
+    assert rec["cotwin/kolkata/b1/measurement"] == 97 and rec["cotwin/kolkata/b1/forecast"] == 96, rec
+
+
+def inspect_messages(path) -> dict:
+    from bridge.inspect import inspect_recording
+
+    return inspect_recording(path)["messages"]

@@ -1,0 +1,42 @@
+"""The fuzz harness on a small scale: 2,000 generated payloads at every key of a live ``cotwin run``
+(benchmarks/fuzz_live.py; the full run fires 10^5 and its report is in docs/protocol.md)."""
+
+from __future__ import annotations
+
+import sys
+from argparse import Namespace
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+
+import fuzz_live  # noqa: E402
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
+
+
+def test_expected_counts_follow_the_subscriptions_one_delivery_per_matching_subscriber():
+    sent = {"cotwin/kolkata/b1/measurement": 3, "cotwin/kolkata/b1/*": 2, "cotwin/kolkata/*/command": 5,
+            "cotwin/kolkata/b9/measurement": 7, "cotwin/kolkata/b1/truth": 1}
+    e = fuzz_live.expected_counts(sent)
+    assert e["twin"] == {"invalid_key": 2 + 5}                           # wildcards: no cotwin key
+    assert e["estimator"] == {"measurement": 3, "invalid_key": 2 * 2}    # b1/* meets both its subscriptions
+    assert e["controller"] == {"measurement": 3, "invalid_key": 2 * 3}
+    assert e["recorder"] == {"measurement": 3 + 7, "invalid_key": 2 + 5, "truth": 1}
+
+
+def test_2000_payloads_at_every_key_crash_nothing_are_all_counted_and_change_no_kpi():
+    r = fuzz_live.fuzz(Namespace(payloads=2000, scenario="kolkata-summer", controller="rule", estimator="kalman",
+                                 days=1, seed=0, rate=3000.0, timeout=30.0, clock="lockstep",
+                                 speed=1.0))
+    assert r["crashed"] == {} and r["complete"], (r["crashed"], r["exit_codes"])
+    assert r["payloads_sent"] >= 1000, r["payloads_sent"]          # a fast run may end before all are out
+    assert set(r["classes"]) >= {"field", "replayed", "stale", "future", "key", "garbage"}, r["classes"]
+    receivers = {row["receiver"] for row in r["rows"]}
+    assert receivers == {"twin", "estimator", "controller", "recorder"}
+    for row in r["rows"]:
+        assert row["counted"] == row["delivered"] == row["sent"], row  # every one met, every one counted
+    assert r["counted_pct"] == 100.0 and r["over_counted"] == 0
+    assert max(r["kpi_dev_pct"].values()) == 0.0, r["kpi_dev_pct"]   # nothing the fuzzer said was applied
+    assert r["fallback_slots"]["fuzzed"] == r["fallback_slots"]["clean"] == 0
