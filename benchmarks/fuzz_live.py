@@ -539,7 +539,8 @@ def fuzz(opts) -> dict:
 def format_report(r: dict) -> str:
     lines = [f"fuzz_live: {r['scenario']}, controller {r['controller']}, estimator {r['estimator']}, "
              f"{r['days']} day(s) ({r['slots']} slots, clock {r['clock']}"
-             f"{'' if r['clock'] == 'lockstep' else ' x' + format(r['speed'], 'g')}); {r['payloads_sent']} payloads sent of {r['payloads_asked']} "
+             f"{'' if r['clock'] == 'lockstep' else ' x' + format(r['speed'], 'g')}); "
+             f"{r['payloads_sent']} payloads sent of {r['payloads_asked']} "
              f"asked, over {r['firing_s']:.0f} s ({r['rate_per_s']:.0f}/s; stopped at slot "
              f"{r['fuzz_stopped_at_slot']}); "
              f"runs: clean {r['clean_s']:.0f} s, fuzzed {r['fuzzed_s']:.0f} s (with start-up)",
