@@ -275,3 +275,37 @@ def inspect_messages(path) -> dict:
     from bridge.inspect import inspect_recording
 
     return inspect_recording(path)["messages"]
+
+
+def test_a_token_heard_twice_is_one_epoch_of_the_plant():
+    """Zenoh may report a token again over a second route: that is no restart (no new run may follow)."""
+    import zenoh
+
+    from bridge.session import Liveliness
+
+    class Sample:
+        def __init__(self, key, kind):
+            self.key_expr, self.kind = key, kind
+
+    seen = []
+    live = Liveliness.__new__(Liveliness)
+    live._alive, live._lock, live._on_change = set(), threading.Lock(), lambda k, a: seen.append((k, a))
+    key = "cotwin/kolkata/b1/alive/twin"
+    for kind in (zenoh.SampleKind.PUT, zenoh.SampleKind.PUT, zenoh.SampleKind.DELETE, zenoh.SampleKind.DELETE,
+                 zenoh.SampleKind.PUT):
+        live._cb(Sample(key, kind))
+    assert seen == [(key, True), (key, False), (key, True)]
+
+
+def test_a_node_counts_what_its_guard_refuses_and_the_slots_it_never_saw():
+    from bridge.messages import decode
+    from bridge.session import NodeBase
+
+    node = NodeBase("estimator", "kolkata", "b1")  # no session: admit() is bookkeeping only
+    guard = SlotGuard(48)
+    verdicts = [node.admit(guard, "measurement", decode(_measurement("b1", k)), lead=True)
+                for k in (0, 1, 5, 5, 2, 10**6 % 10**7)]
+    assert verdicts == ["first", "next", "gap", None, None, None]
+    c = node.counters.as_dict()
+    assert c["lost_slots"] == {"measurement": 3} and c["ignored"] == {"measurement": 3}
+    assert c["ignored_why"] == {"replayed": 1, "stale": 1, "future": 1}
