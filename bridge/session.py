@@ -261,9 +261,8 @@ class SlotGuard:
     A stream's slots must go forward: a slot already seen is ``replayed``, an older one ``stale`` (both
     refused, so that a replayed slot 0 mid-run resets nothing); a slot more than ``window`` ahead of the
     last one is ``future`` and refused (one message with slot 10^6 must not make every real slot look
-    stale) -- unless the stream has been silent for ``silence_s`` (nothing taken) and the next message
-    follows it (``candidate + 1``): a plant back after a long gap. While the stream goes on, no sequence of
-    far-future slots is believed.
+    stale, and no sequence of them moves the stream) -- unless the plant's token came back since the last
+    one was taken (``epoch``): a plant that lost its links for longer than a day of slots and returns.
     Slots skipped forward are ``lost`` (a gap). A new run is believed when a slot goes back (to 0, or to
     any slot <= the last) after the plant's liveliness token came back (``epoch``: a restarted plant, a
     replay), or when slot 0 follows the plant's closing measurement (``final``; the closing measurement
@@ -271,47 +270,43 @@ class SlotGuard:
     starts the new run for every stream of the building; the others follow it.
     """
 
-    def __init__(self, window: int, silence_s: float = 10.0):
+    def __init__(self, window: int):
         if window < 1:
             raise ValueError(f"window must be >= 1 slot, got {window}")
         self.window = int(window)
-        self.silence_s = float(silence_s)
         self.run = 0
         self.closed = False
-        self._streams: dict[str, list] = {}  # label -> [run, last, epoch, candidate, time taken]
+        self._streams: dict[str, list] = {}  # label -> [run, last slot taken, plant epoch then]
 
     def last(self, label: str) -> int | None:
         st = self._streams.get(label)
         return None if st is None or st[0] != self.run else st[1]
 
     def check(self, label: str, slot: int, epoch: int = 0, *, lead: bool = False, final: bool = False,
-              same_ok: bool = False, now: float | None = None) -> tuple[str, int]:
+              same_ok: bool = False) -> tuple[str, int]:
         """The verdict on a message of stream ``label`` for ``slot`` (one of :data:`ACCEPTED` or
         :data:`REFUSED`) and the number of slots lost before it (a gap). An accepted slot becomes the stream's
-        last; ``lead`` with ``new_run``: every stream of the building starts afresh. ``now``: a monotonic
-        time [s] (default: now)."""
-        now = time.monotonic() if now is None else now
+        last; ``lead`` with ``new_run``: every stream of the building starts afresh."""
         st = self._streams.get(label)
         if st is None or st[0] != self.run:
-            self._streams[label] = [self.run, slot, epoch, None, now]
+            self._streams[label] = [self.run, slot, epoch]
             return self._taken(lead, final, "first"), 0
-        _, last, seen_epoch, candidate, t_taken = st
+        _, last, seen_epoch = st
         if slot <= last:
             if epoch != seen_epoch or (self.closed and slot == 0 < last):
                 if lead:
                     self.run += 1
-                self._streams[label] = [self.run, slot, epoch, None, now]
+                self._streams[label] = [self.run, slot, epoch]
                 return self._taken(lead, final, "new_run"), 0
             if slot == last:
                 return ("same", 0) if same_ok else ("replayed", 0)
             return "stale", 0
         if slot - last > self.window:
-            if candidate is not None and slot == candidate + 1 and now - t_taken >= self.silence_s:
-                self._streams[label] = [self.run, slot, epoch, None, now]
-                return self._taken(lead, final, "jump"), 0
-            st[3] = slot
-            return "future", 0
-        self._streams[label] = [self.run, slot, epoch, None, now]
+            if epoch == seen_epoch:
+                return "future", 0
+            self._streams[label] = [self.run, slot, epoch]  # the plant is back, far ahead
+            return self._taken(lead, final, "jump"), 0
+        self._streams[label] = [self.run, slot, epoch]
         lost = slot - last - 1
         return self._taken(lead, final, "gap" if lost else "next"), lost
 

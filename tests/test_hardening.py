@@ -42,15 +42,15 @@ def test_a_replayed_or_stale_slot_is_refused_and_slot_0_mid_run_resets_nothing()
 
 
 def test_a_far_future_slot_is_refused_and_does_not_silence_the_stream():
-    g = SlotGuard(48, silence_s=10.0)
-    _take(g, range(10), now=0.0)
-    assert _take(g, [10**6, 10, 11], now=1.0) == ["future", "next", "next"]  # the real slots go on
-    assert _take(g, [59 + 1], now=1.0) == ["future"]                         # 49 ahead of 11: beyond the window
-    assert _take(g, [58, 500, 700], now=2.0) == ["gap", "future", "future"]  # within it (a gap); far slots
-    assert _take(g, [701, 702, 703], now=5.0) == ["future"] * 3  # consecutive, but the stream is not silent
-    assert _take(g, [59], now=6.0) == ["next"]
-    assert _take(g, [900, 901], now=16.5) == ["future", "jump"]  # silent for 10 s, then two in a row: a jump
-    assert g.last("measurement") == 901
+    g = SlotGuard(48)
+    _take(g, range(10))
+    assert _take(g, [10**6, 10, 11]) == ["future", "next", "next"]  # the real slots go on
+    assert _take(g, [59 + 1]) == ["future"]                          # 49 ahead of 11: beyond the window
+    assert _take(g, [58, 500, 700]) == ["gap", "future", "future"]  # within it (a gap); far slots
+    assert _take(g, range(701, 801)) == ["future"] * 100             # no sequence of them moves the stream
+    assert _take(g, [59]) == ["next"]
+    assert _take(g, [900], epoch=1) == ["jump"]  # the plant's token came back: a plant back after a long gap
+    assert g.last("measurement") == 900
 
 
 def test_a_new_run_needs_the_plant_token_back_or_the_closing_measurement():
