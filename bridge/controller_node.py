@@ -158,7 +158,8 @@ def run_controller(*, site: str, building: str, controller: str = "rule", option
                 if old < k and pending[old].m is not None:  # measured but overtaken by a newer slot: no command
                     stats["skipped_slots"] += 1
                 del pending[old]
-        return {"counters": node.counters.as_dict(), **stats}
+        node.inbox.discard()  # what is left unread at the stop is dropped, and counted
+        return {"counters": node.counters.as_dict(), "dropped": node.inbox.dropped, **stats}
 
 
 def _warm_up(sc: Scenario, horizon: int) -> None:

@@ -165,4 +165,5 @@ def run_estimator(*, site: str, building: str, estimator: str = "kalman", scenar
             diag = jsonable(getattr(est, "diagnostics", {}) or {})
             node.publish_diagnostics(hdr, update_ms=ms, estimator_diagnostics=diag,
                                      zone_temperature_std_c=out.get("zone_temperature_std_c"))
-        return {"counters": node.counters.as_dict(), **stats}
+        node.inbox.discard()  # what is left unread at the stop is dropped, and counted
+        return {"counters": node.counters.as_dict(), "dropped": node.inbox.dropped, **stats}

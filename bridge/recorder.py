@@ -407,9 +407,10 @@ def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", serve
 
         def on_token(sample) -> None:
             info = parse_key(str(sample.key_expr))
-            if info is not None and info.building in accepted:
+            if info is not None and (info.building == SITE_BUILDING or admitted(info.building)):
                 recorder.liveliness(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
-                if info.role in PLANT_ROLES and sample.kind == zenoh.SampleKind.PUT:
+                if info.role in PLANT_ROLES and info.building != SITE_BUILDING and \
+                        sample.kind == zenoh.SampleKind.PUT:
                     ask(info.building)  # the plant is up: its config can be asked before its first message
 
         live = node.session.liveliness().declare_subscriber(f"cotwin/{site}/**", on_token, history=True)

@@ -511,6 +511,7 @@ class NodeBase:
         return self
 
     def __exit__(self, *exc) -> None:
+        self.inbox.discard()  # unread at the stop: dropped, and counted in the closing diagnostics
         try:
             self.publish_diagnostics(final=True)
         except Exception as e:  # noqa: BLE001 - best effort on the way out

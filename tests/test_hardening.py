@@ -9,6 +9,7 @@ flooded with made-up buildings that must stay bounded and stop on SIGINT within 
 from __future__ import annotations
 
 import json
+import os
 import signal
 import threading
 import time
@@ -309,3 +310,46 @@ def test_a_node_counts_what_its_guard_refuses_and_the_slots_it_never_saw():
     c = node.counters.as_dict()
     assert c["lost_slots"] == {"measurement": 3} and c["ignored"] == {"measurement": 3}
     assert c["ignored_why"] == {"replayed": 1, "stale": 1, "future": 1}
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_50000_far_future_measurements_cost_a_controller_little_and_are_all_counted(tmp_path):
+    import zenoh
+
+    ep_ctl, ep_me = loopback_endpoint(), loopback_endpoint()
+    log = tmp_path / "controller.log"
+    ctl = spawn("control", "--controller", "rule", "--scenario", "kolkata-summer", "--json", "--listen", ep_ctl,
+                "--connect", ep_me, log=log)
+    n = 50_000
+    try:
+        with zenoh.open(zenoh_config([ep_me], [ep_ctl])) as session:
+            assert _wait(lambda: any(True for _ in session.liveliness().get("cotwin/kolkata/b1/alive/controller",
+                                                                           timeout=1.0)), 240)
+            key = "cotwin/kolkata/b1/measurement"
+            for k in range(3):  # a plant's first slots (no forecast: nothing to act on yet)
+                session.put(key, _measurement("b1", k))
+            rss0 = _rss_mb(ctl.pid)
+            cpu0 = _cpu_s(ctl.pid)
+            for i in range(n):  # distinct slots, each more than a day ahead
+                session.put(key, _measurement("b1", 100 + 7 * i))
+            time.sleep(3.0)  # let it read what is queued
+            rss1, cpu1 = _rss_mb(ctl.pid), _cpu_s(ctl.pid)
+            ctl.send_signal(signal.SIGTERM)
+            ctl.wait(60)
+    finally:
+        end(ctl)
+    assert ctl.returncode == 0, log.read_text()[-3000:]
+    out = json.loads(log.read_text().strip().splitlines()[-1])
+    why = out["counters"]["ignored_why"]
+    assert out["counters"]["received"]["measurement"] == n + 3 - out.get("dropped", 0)
+    assert why["future"] == n - out.get("dropped", 0), why
+    assert rss1 - rss0 < 40, (rss0, rss1)   # nothing kept per slot
+    assert cpu1 - cpu0 < 30, (cpu0, cpu1)   # ~50 us a message (the issue: ~60 s of CPU for 50,000)
+
+
+def _cpu_s(pid: int) -> float:
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
