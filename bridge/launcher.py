@@ -474,7 +474,8 @@ def run(opts: RunOptions) -> dict:
         result["timing"] = {"startup_s": (min(starts) if starts else t_launch) - t_launch,
                             "loop_s": max((s.get("loop_s", 0.0) for s in result["buildings"].values()), default=0.0),
                             "total_s": time.time() - t_launch}
-        result["diagnostics"] = {k: {"counters": v.get("counters"), "dropped": v.get("dropped")}
+        result["diagnostics"] = {k: {"counters": v.get("counters"), "dropped": v.get("dropped"),
+                                     **{n: x for n, x in v.items() if type(x) in (int, float, bool)}}
                                  for k, v in watcher.latest.items()}
         result["launcher_rejected"] = watcher.rejected
         rec_summary = log_dir / "summary-recorder.json"

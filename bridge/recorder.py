@@ -380,6 +380,14 @@ def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", serve
                         "not configured" if buildings is not None else f"more than {max_buildings} buildings")
         return False
 
+    def _valid(item, info) -> bool:
+        """Whether a payload decodes at all (no context): what does not is rejected at once, not held."""
+        try:
+            decode(item.payload, kind=info.kind, site=info.site, building=info.building, explain=False)
+            return True
+        except MessageError:
+            return False
+
     def handle(item, info) -> None:
         prefix = f"cotwin/{info.site}/{info.building}"
         zones = recorder.zone_names.get(prefix)  # known once the building's config is in
@@ -393,10 +401,14 @@ def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", serve
             return
         recorder.message(item.key, item.payload, msg)
 
-    def release(building: str) -> None:
-        for it in held.pop(building, ()):
+    def release(building: str, until: float | None = None) -> None:
+        q = held.get(building, ())
+        while q and (until is None or time.perf_counter() < until):
+            it = q.popleft()
             handle(it, parse_key(it.key))
-        held_since.pop(building, None)
+        if not q:
+            held.pop(building, None)
+            held_since.pop(building, None)
 
     for b in accepted:
         guards[b] = SlotGuard(DEFAULT_WINDOW)
@@ -424,11 +436,11 @@ def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", serve
             for b in list(held):  # a building's held messages go on once its config is in (or will not come)
                 if f"cotwin/{site}/{b}" in recorder.runs or node.stop or \
                         time.monotonic() - held_since[b] > config_wait_s:
-                    if f"cotwin/{site}/{b}" not in recorder.runs:
+                    if f"cotwin/{site}/{b}" not in recorder.runs and b not in no_config:
                         no_config.add(b)
                         log.warning("record: no config from %s within %.0f s: recording its messages unchecked "
                                     "against the run", b, config_wait_s)
-                    release(b)
+                    release(b, t_stop + drain_s if t_stop is not None else None)
             item = node.inbox.get(0.2)
             if item is None:
                 continue
@@ -446,7 +458,7 @@ def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", serve
                 node.counters.ignore(info.label, f"put_on_{info.kind}", node.role)
                 continue
             b = info.building
-            if f"cotwin/{site}/{b}" not in recorder.runs and b not in no_config:
+            if f"cotwin/{site}/{b}" not in recorder.runs and b not in no_config and _valid(item, info):
                 # before its config the recorder cannot tell the plant's messages from near misses (zones,
                 # horizon, slots of the run unknown): they wait for it, a bounded backlog
                 ask(b)

@@ -150,8 +150,11 @@ def test_a_flooded_recorder_keeps_to_its_buildings_and_stops_on_sigint_within_se
             time.sleep(6.0)
             threads_flooded = _threads(rec.pid)
             rss_mb = _rss_mb(rec.pid)
+            backlog = b'{"kind": "measurement", "schema": 2, "slot": 1e308}'  # each one a rejection to record
+            for _ in range(60_000):
+                session.put("cotwin/kolkata/b1/measurement", backlog)
             t0 = time.monotonic()
-            rec.send_signal(signal.SIGINT)  # while the flood goes on
+            rec.send_signal(signal.SIGINT)  # while the flood goes on, with a backlog of rejections to record
             rec.wait(30)
             took = time.monotonic() - t0
             stop.set()
@@ -159,17 +162,18 @@ def test_a_flooded_recorder_keeps_to_its_buildings_and_stops_on_sigint_within_se
     finally:
         end(rec)
     assert rec.returncode == 0, (tmp_path / "recorder.log").read_text()[-3000:]
-    assert took < 5.0, took
+    assert took < 8.0, took  # SIGINT: its queue emptied for at most 2 s, the rest dropped (counted), closed
     out = json.loads(summary.read_text())
     c = out["counters"]
     assert out["buildings"] == ["b1", "fake0", "fake1", "fake2"], out["buildings"]
+    assert out["dropped_at_exit"] > 0, out["dropped_at_exit"]  # the backlog it did not wait for
     assert out["messages"] == 4  # one measurement of each building it keeps
     assert threads_flooded <= threads0 + 16, (threads0, threads_flooded)  # no thread per building (5000+ met)
     assert rss_mb < 1500, rss_mb
     assert sent["fake"] > 5000
     received = c["received"]["measurement"]
-    assert received + out["dropped"] <= sent["fake"] + sent["b1"] and received > 5000
-    # every measurement it received is accounted for: recorded, refused for its building, or a repeated slot
+    assert received + out["dropped"] <= sent["fake"] + sent["b1"] + 60_000 and received > 5000
+    # every measurement it received is accounted for: recorded, refused for its building, or rejected
     why = c["ignored_why"]
     assert received == 4 + c["ignored"]["measurement"] + c["rejected"].get("measurement", 0), c
     assert why["unknown_building"] == c["ignored"]["measurement"] > 5000, c
@@ -231,12 +235,13 @@ def test_replayed_stale_and_far_future_slots_reset_nothing_silence_nothing_and_a
                 first.setdefault(kind, payload)
                 if k < 3 or obj.get("final"):
                     continue
-                session.put(key, first[kind])            # slot 0 again, mid-run
-                session.put(key, payload)                # this slot again
+                block = zenoh.CongestionControl.BLOCK    # none lost on the way
+                session.put(key, first[kind], congestion_control=block)  # slot 0 again, mid-run
+                session.put(key, payload, congestion_control=block)      # this slot again
                 sent["replayed_0"] += 1
                 sent["duplicate"] += 1
                 if k + 60 < 96:                           # far ahead, yet within the run's 96 slots
-                    session.put(key, json.dumps(dict(obj, slot=k + 60)).encode())
+                    session.put(key, json.dumps(dict(obj, slot=k + 60)).encode(), congestion_control=block)
                     sent["future"] += 1
 
         thread = threading.Thread(target=attack, daemon=True)
@@ -328,11 +333,12 @@ def test_50000_far_future_measurements_cost_a_controller_little_and_are_all_coun
                                                                            timeout=1.0)), 240)
             key = "cotwin/kolkata/b1/measurement"
             for k in range(3):  # a plant's first slots (no forecast: nothing to act on yet)
-                session.put(key, _measurement("b1", k))
+                session.put(key, _measurement("b1", k), congestion_control=zenoh.CongestionControl.BLOCK)
             rss0 = _rss_mb(ctl.pid)
             cpu0 = _cpu_s(ctl.pid)
+            block = zenoh.CongestionControl.BLOCK  # none lost on the way: the controller must meet them all
             for i in range(n):  # distinct slots, each more than a day ahead
-                session.put(key, _measurement("b1", 100 + 7 * i))
+                session.put(key, _measurement("b1", 100 + 7 * i), congestion_control=block)
             time.sleep(3.0)  # let it read what is queued
             rss1, cpu1 = _rss_mb(ctl.pid), _cpu_s(ctl.pid)
             ctl.send_signal(signal.SIGTERM)
