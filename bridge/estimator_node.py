@@ -48,6 +48,7 @@ def fetch_scenario(node: NodeBase, timeout_s: float) -> tuple[Scenario, ConfigMs
     last_error = "no answer"
     while not node.stop and time.monotonic() < deadline:
         for reply in node.session.get(node.keys.config, consolidation=zenoh.ConsolidationMode.NONE,
+                                      target=zenoh.QueryTarget.ALL,  # every answer, not the nearest only
                                       timeout=min(2.0, max(deadline - time.monotonic(), 0.1))):
             if reply.ok is None:
                 last_error = "error reply"

@@ -330,6 +330,7 @@ def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", serve
         keys = Keys(info.site, info.building)
         try:
             for reply in node.session.get(keys.config, consolidation=zenoh.ConsolidationMode.NONE,
+                                          target=zenoh.QueryTarget.ALL,  # every answer, not the nearest only
                                           timeout=min(config_timeout_s, 1.0)):
                 if reply.ok is None:
                     continue
@@ -469,8 +470,8 @@ def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", serve
                     node.counters.ignore(info.label, "over_capacity", node.role, f"{b}: waiting for its config")
                 q.append(item)
                 continue
-            if b in held:  # its config came in a moment ago: what waited goes first, in order
-                release(b)
+            if b in held and f"cotwin/{site}/{b}" in recorder.runs:  # its config came in a moment ago: what
+                release(b)                                                 # waited goes first, in order
             handle(item, info)
         stats["dropped_at_exit"] = sum(len(held.pop(b)) for b in list(held))  # the drain's time ran out
         stats["no_config"] = sorted(no_config)
