@@ -278,7 +278,7 @@ def test_replayed_stale_and_far_future_slots_reset_nothing_silence_nothing_and_a
 
 
 def inspect_messages(path) -> dict:
-    from bridge.inspect import inspect_recording
+    from bridge.inspect_rrd import inspect_recording
 
     return inspect_recording(path)["messages"]
 
