@@ -62,7 +62,8 @@ def cmd_estimate(args) -> int:
 
     ids = _buildings(args)
     out = run_estimator(site=args.site, building=args.building, estimator=args.estimator, scenario=args.scenario,
-                        config_timeout_s=args.config_timeout, buildings=ids, **zenoh_options(args))
+                        config_timeout_s=args.config_timeout, buildings=ids, model=args.model,
+                        **zenoh_options(args))
     n = sum(o.get("estimates", 0) for o in out.values()) if ids else out["estimates"]
     _print(out, args.json, f"cotwin estimate: {n} estimates published")
     return 0
@@ -75,7 +76,8 @@ def cmd_control(args) -> int:
     out = run_controller(site=args.site, building=args.building, controller=args.controller,
                          options=_controller_options(args), seed=args.seed, source=args.source,
                          scenario=args.scenario, estimate_wait_s=args.estimate_wait,
-                         config_timeout_s=args.config_timeout, buildings=ids, **zenoh_options(args))
+                         config_timeout_s=args.config_timeout, buildings=ids, model=args.model,
+                         **zenoh_options(args))
     n = sum(o.get("commands", 0) for o in out.values()) if ids else out["commands"]
     _print(out, args.json, f"cotwin control: {n} commands published")
     return 0
@@ -136,7 +138,8 @@ def cmd_run(args) -> int:
                       router=args.router, codec=args.codec, clock=args.clock, speed=args.speed,
                       timeout_s=args.timeout, sensor_noise=not args.no_sensor_noise,
                       forecast_error=args.forecast_error, log_dir=args.log_dir, progress=not args.json,
-                      serve=args.serve, grpc_port=args.grpc_port, grpc_bind=args.grpc_bind, web=not args.no_web,
+                      serve=args.serve, model=args.model, grpc_port=args.grpc_port, grpc_bind=args.grpc_bind,
+                      web=not args.no_web,
                       web_port=args.web_port,
                       serve_linger_s=args.serve_linger,
                       local_endpoint=None if args.local_endpoint == "none" else args.local_endpoint or LOCAL_ENDPOINT,
@@ -265,6 +268,8 @@ def add_subcommands(sub, add_controller_args) -> None:
     _scenario_arg(s, None)
     s.add_argument("--estimator", choices=estimator_names(), default="kalman", help=estimator_help())
     s.add_argument("--config-timeout", type=float, default=60.0)
+    s.add_argument("--model", help="model file (cotwin calibrate) to plan and estimate with instead of the plant's "
+                                   "parameters (a plant that publishes no building model)")
     s.add_argument("--json", action="store_true")
     _buildings_arg(s)
     add_zenoh_args(s)
@@ -278,6 +283,8 @@ def add_subcommands(sub, add_controller_args) -> None:
                    help="act on the estimator's estimate (default) or the raw measurement")
     s.add_argument("--estimate-wait", type=float, default=2.0, help="longest wait for a slot's estimate [s]")
     s.add_argument("--config-timeout", type=float, default=60.0)
+    s.add_argument("--model", help="model file (cotwin calibrate) to plan and estimate with instead of the plant's "
+                                   "parameters (a plant that publishes no building model)")
     s.add_argument("--json", action="store_true")
     add_controller_args(s)
     _buildings_arg(s)
@@ -320,6 +327,8 @@ def add_subcommands(sub, add_controller_args) -> None:
     s.add_argument("--log-dir", help="keep the processes' logs here")
     s.add_argument("--router", action="store_true",
                    help="start a cotwin router and run every process as its client (--connect: where it connects)")
+    s.add_argument("--model", help="model file (cotwin calibrate) the estimator and the controller are given "
+                                   "instead of the plant's parameters (a plant that publishes no building model)")
     s.add_argument("--json", action="store_true")
     s.add_argument("--local-endpoint", metavar="ENDPOINT",
                    help="also listen here if it is free, so that processes started without endpoints on this "

@@ -61,7 +61,7 @@ def run_controller(*, site: str, building: str = "b1", controller: str = "rule",
                    seed: int = 0, source: str = "measurement", scenario: str | Scenario | None = None, listen=(),
                    connect=(), mode: str | None = "peer", estimate_wait_s: float = 2.0, config_timeout_s: float = 60.0,
                    zenoh_file: str | None = None, secure: str | None = None,
-                   buildings: list[str] | None = None) -> dict:
+                   buildings: list[str] | None = None, model: str | None = None) -> dict:
     """Run the controller node until SIGINT/SIGTERM; returns its counters (with ``buildings``, a list of ids:
     one process for all of them, one session, a controller per building, each building's loop in a thread;
     returns each one's counters by building)."""
@@ -80,12 +80,13 @@ def run_controller(*, site: str, building: str = "b1", controller: str = "rule",
     cache = ScenarioCache()
     with fleet:
         out = serve_buildings(fleet, lambda node: _serve(node, ctrls[node.building], controller, seed, source, sc,
-                                                         estimate_wait_s, config_timeout_s, cache), "controller")
+                                                         estimate_wait_s, config_timeout_s, cache, model),
+                              "controller")
     return out if buildings else out[building]
 
 
 def _serve(node: NodeBase, ctrl, controller: str, seed: int, source: str, sc: Scenario | None,
-           estimate_wait_s: float, config_timeout_s: float, cache=None) -> dict:
+           estimate_wait_s: float, config_timeout_s: float, cache=None, model: str | None = None) -> dict:
     """One building's controller loop on its node, until the stop flag."""
     with node:
         keys = node.keys
@@ -97,6 +98,9 @@ def _serve(node: NodeBase, ctrl, controller: str, seed: int, source: str, sc: Sc
         if sc is None:
             sc, _ = fetch_scenario(node, config_timeout_s, cache)
         node.n_zones = sc.n_zones
+        if model is not None:  # a plant that publishes no building model: plan/estimate with this file's
+            sc = sc.with_model(model)
+            log.info("%s uses the model %s", node.role, sc.model_source)
         ctrl.reset(sc, seed)
         horizon = int(getattr(ctrl, "horizon", None) or sc.params.slots_per_day)
         log.info("controller %s for %s/%s (source %s, horizon %d)", controller, node.site, node.building, source,
@@ -107,7 +111,7 @@ def _serve(node: NodeBase, ctrl, controller: str, seed: int, source: str, sc: Sc
         pending: dict[int, _Slot] = {}
         last_acted = -1
         stats = {"commands": 0, "errors": 0, "from_measurement": 0, "from_estimate": 0, "short_forecasts": 0,
-                 "act_ms_max": 0.0, "resets": 0, "skipped_slots": 0}
+                 "act_ms_max": 0.0, "resets": 0, "skipped_slots": 0, "model": sc.model_source}
         node.extra_diagnostics = stats
         warned_short = False
         guard = SlotGuard(sc.params.slots_per_day)

@@ -22,8 +22,10 @@ __all__ = ["forecast_to_msg", "forecast_from_msg", "observation_from", "estimato
 _FORECAST_ARRAYS = ("outdoor_c", "ghi_w_m2", "pv_kw", "solar_gains_kw", "internal_gains_kw", "non_hvac_kw",
                     "price_rs_per_kwh", "sell_price_rs_per_kwh", "grid_available", "occupied", "comfort_lower_c",
                     "comfort_upper_c")
-#: forecast series a plant without a moisture model (or an older sender) leaves out
-_FORECAST_OPTIONAL = ("outdoor_humidity_kg_kg", "ventilation_kg_s", "latent_gains_kw")
+#: forecast series a plant without a moisture model (or an older sender) leaves out; and the weather a model
+#: computes its own gains from (a publisher may leave them out)
+_FORECAST_OPTIONAL = ("outdoor_humidity_kg_kg", "ventilation_kg_s", "latent_gains_kw", "facade_irradiance_w_m2",
+                      "occupancy")
 #: Observation field <- LastSlot field (means over the previous slot)
 METER_FIELDS = {"pv_kw": "pv_available_kw", "hvac_kw": "hvac_kw", "non_hvac_kw": "non_hvac_kw",
                 "battery_kw": "battery_kw", "grid_import_kw": "grid_import_kw", "grid_export_kw": "grid_export_kw"}
@@ -115,6 +117,7 @@ def estimator_input(meas: Measurement, previous: Measurement | None, previous_fo
         g = np.asarray(previous_forecast.solar_gains_kw[0], float) + np.asarray(previous_forecast.internal_gains_kw[0],
                                                                                  float)
         out["gains_forecast_kw"] = g.tolist()
+        out["forecast"] = forecast_from_msg(previous_forecast, 1)  # a model's own gains come from its weather
     return out
 
 

@@ -74,7 +74,7 @@ def fetch_scenario(node: NodeBase, timeout_s: float, cache: ScenarioCache | None
 def run_estimator(*, site: str, building: str = "b1", estimator: str = "kalman",
                   scenario: str | Scenario | None = None, listen=(), connect=(), mode: str | None = "peer",
                   config_timeout_s: float = 60.0, options: dict | None = None, zenoh_file: str | None = None,
-                  secure: str | None = None, buildings: list[str] | None = None) -> dict:
+                  secure: str | None = None, buildings: list[str] | None = None, model: str | None = None) -> dict:
     """Run the estimator node until SIGINT/SIGTERM; returns its counters (with ``buildings``, a list of ids:
     one process for all of them, one session, each building's loop in a thread; returns each one's
     counters by building)."""
@@ -90,7 +90,7 @@ def run_estimator(*, site: str, building: str = "b1", estimator: str = "kalman",
     fleet.stop.install()
     cache = ScenarioCache()
     with fleet:
-        out = serve_buildings(fleet, lambda node: _serve(node, estimator, sc, options, config_timeout_s, cache),
+        out = serve_buildings(fleet, lambda node: _serve(node, estimator, sc, options, config_timeout_s, cache, model),
                               "estimator")
     return out if buildings else out[building]
 
@@ -115,7 +115,7 @@ class ScenarioCache:
 
 
 def _serve(node: NodeBase, estimator: str, sc: Scenario | None, options: dict | None, config_timeout_s: float,
-           cache: ScenarioCache | None = None) -> dict:
+           cache: ScenarioCache | None = None, model: str | None = None) -> dict:
     """One building's estimator loop on its node, until the stop flag."""
     with node:
         keys = node.keys
@@ -125,13 +125,17 @@ def _serve(node: NodeBase, estimator: str, sc: Scenario | None, options: dict | 
         if sc is None:
             sc, _ = fetch_scenario(node, config_timeout_s, cache)
         node.n_zones = sc.n_zones
+        if model is not None:  # a plant that publishes no building model: plan/estimate with this file's
+            sc = sc.with_model(model)
+            log.info("%s uses the model %s", node.role, sc.model_source)
         est = make_estimator(estimator, sc, **(options or {}))
         node.announce()  # ready: the twin may start
         log.info("estimator %s for %s/%s: %d zones", estimator, node.site, node.building, sc.n_zones)
         forecasts: dict[int, ForecastMsg] = {}
         previous: Measurement | None = None
         started = False
-        stats = {"estimates": 0, "gaps": 0, "out_of_order": 0, "update_ms_max": 0.0, "estimator_errors": 0}
+        stats = {"estimates": 0, "gaps": 0, "out_of_order": 0, "update_ms_max": 0.0, "estimator_errors": 0,
+                 "model": sc.model_source}
         node.extra_diagnostics = stats
         guard = SlotGuard(sc.params.slots_per_day)
         while not node.stop:

@@ -124,6 +124,8 @@ class RunOptions:
     """Children log at INFO level into their log files."""
     keep_samples: bool = False
     """Keep the twins' per-slot latency samples in the result (benchmarks)."""
+    model: str | None = None
+    """A model file (``cotwin calibrate``) the estimator and the controller are given instead of the plant's."""
 
     def __post_init__(self) -> None:
         if self.estimator not in ESTIMATOR_CHOICES:
@@ -362,12 +364,14 @@ def _group_argv(group: list[str]) -> tuple[str, list[str]]:
 
 def start_helpers(mesh: Mesh, *, site: str, buildings: list[str], record: Path | None, serve, estimator: str,
                   controller: str | None, seed: int, ctrl_argv: list[str], scenario: str | None, log_dir: Path,
-                  verbose: bool, groups: list[list[str]] | None = None) -> list[Proc]:
+                  verbose: bool, groups: list[list[str]] | None = None, model: str | None = None) -> list[Proc]:
     """Recorder (serving the live stream ``serve``, a :class:`bridge.recorder.LiveStream`, if given), then an
     estimator (unless ``none``) and a controller (unless None) per group of buildings (``groups``; default: a
     group per building)."""
     procs = []
     scen = ["--scenario", scenario] if scenario else []
+    if model is not None:
+        scen += ["--model", str(Path(model).resolve())]
     if record is not None:
         ls, cn = mesh.endpoints()
         argv = ["record", "--out", str(record), "--buildings", ",".join(buildings),
@@ -518,7 +522,7 @@ def run(opts: RunOptions) -> dict:
         helpers = start_helpers(mesh, site=opts.site, buildings=buildings, record=record, serve=live,
                                 estimator=opts.estimator, controller=controller, seed=opts.seed,
                                 ctrl_argv=ctrl_argv, scenario=None, log_dir=log_dir, verbose=opts.verbose,
-                                groups=groups)
+                                groups=groups, model=opts.model)
         procs.extend(helpers)
         if live is not None:  # say where to look once the stream is there
             _wait_for_stream(live, [p for p in helpers if p.role == "recorder"])

@@ -19,7 +19,7 @@ from .prices import price_profile_rs_per_kwh
 from .pv import plane_of_array_irradiance_w_m2, pv_power_kw
 from .scenario import Scenario
 from .weather import kolkata_weather, paper_day_weather
-from .zones import solar_gains_kw
+from .zones import FACADE_AZIMUTHS_DEG, solar_gains_kw
 
 __all__ = ["DayExogenous", "World", "facade_irradiance_w_m2"]
 
@@ -36,6 +36,7 @@ class DayExogenous:
     outdoor_c: np.ndarray              # (N,) [C]
     outdoor_humidity_kg_kg: np.ndarray  # (N,) humidity ratio [kg/kg]
     ghi_w_m2: np.ndarray               # (N,) [W/m2]
+    facade_irradiance_w_m2: np.ndarray  # (N, 4) on vertical planes facing N, E, S, W [W/m2]
     solar_gains_kw: np.ndarray         # (N, n) [kW]
     internal_gains_kw: np.ndarray      # (N, n) realised [kW]
     internal_gains_nominal_kw: np.ndarray  # (N, n) the schedule a controller may know [kW]
@@ -58,9 +59,11 @@ class DayExogenous:
         return self.solar_gains_kw + self.internal_gains_kw
 
 
-def facade_irradiance_w_m2(weather, building) -> np.ndarray:
-    """Irradiance on the plane of each exterior wall (vertical, facing its azimuth). [W/m2], (N, walls)"""
-    per_azimuth: dict[float, np.ndarray] = {}
+def facade_irradiance_w_m2(weather, building, per_azimuth: dict | None = None) -> np.ndarray:
+    """Irradiance on the plane of each exterior wall (vertical, facing its azimuth). [W/m2], (N, walls)
+
+    ``per_azimuth`` (azimuth -> (N,) irradiance) holds planes already computed and receives the new ones."""
+    per_azimuth = {} if per_azimuth is None else per_azimuth
     cols = []
     for _zone, _area, azimuth in building.exterior_walls:
         if azimuth not in per_azimuth:
@@ -118,7 +121,9 @@ class World:
         hours = (np.arange(n_sub) + 0.5) * p.substep_s / 3600.0
         outdoor = np.asarray(weather.outdoor_temperature_c, float)
         ghi = np.asarray(weather.ghi_w_m2, float)
-        sol = solar_gains_kw(facade_irradiance_w_m2(weather, bld), weather.ghi_w_m2, bld)
+        planes = {az: plane_of_array_irradiance_w_m2(weather, 90.0, az) for az in FACADE_AZIMUTHS_DEG}
+        facades = np.stack([planes[az] for az in FACADE_AZIMUTHS_DEG], axis=1)
+        sol = solar_gains_kw(facade_irradiance_w_m2(weather, bld, planes), weather.ghi_w_m2, bld)
         poa = plane_of_array_irradiance_w_m2(weather, p.pv.tilt_deg, p.pv.azimuth_deg)
         derate = p.pv.temperature_coefficient_per_k != 0
         if p.pv.area_m2 > 0 and p.pv.panel_yield > 0 and p.pv.performance_ratio > 0:
@@ -134,6 +139,8 @@ class World:
                                                  realised=False)
         area = float(bld.floor_area_m2.sum())
         vent = ventilation_kg_s(sc.loads.people_per_m2 * area * occ, area, occ, p.hvac)
+        if bld.internal_gains_scale is not None:
+            gains, gains_nom = gains * bld.internal_gains_scale, gains_nom * bld.internal_gains_scale
         flat = sc.price.flat_rs_per_kwh if sc.price.source == "flat" else None
         price = price_profile_rs_per_kwh(sc.price.source, [date], slot_s=p.slot_s, seed=sc.price.seed,
                                          flat_rs_per_kwh=flat)[0]
@@ -150,7 +157,7 @@ class World:
         return DayExogenous(
             date=date, outdoor_c=outdoor,
             outdoor_humidity_kg_kg=np.asarray(weather.outdoor_humidity_ratio_kg_kg, float),
-            ghi_w_m2=ghi, solar_gains_kw=sol, internal_gains_kw=gains,
+            ghi_w_m2=ghi, facade_irradiance_w_m2=facades, solar_gains_kw=sol, internal_gains_kw=gains,
             internal_gains_nominal_kw=gains_nom, latent_gains_kw=latent,
             latent_gains_nominal_kw=latent_nom, ventilation_kg_s=vent,
             non_hvac_kw=nh, non_hvac_nominal_kw=nh_nom,
@@ -200,7 +207,8 @@ class World:
     def horizon(self, date: dt.date, slot: int, horizon: int) -> dict[str, np.ndarray]:
         """The true slot-mean series over ``horizon`` slots from (``date``, ``slot``), across midnight.
 
-        Keys: outdoor_c, outdoor_humidity_kg_kg, ventilation_kg_s, ghi_w_m2, pv_kw, solar_gains_kw (H, n),
+        Keys: outdoor_c, outdoor_humidity_kg_kg, ventilation_kg_s, ghi_w_m2, facade_irradiance_w_m2 (H, 4: N, E,
+        S, W), occupancy (nominal share), pv_kw, solar_gains_kw (H, n),
         internal_gains_kw (H, n) realised, latent_gains_kw (H, n) realised, latent_gains_nominal_kw (H, n),
         internal_gains_nominal_kw, non_hvac_kw, non_hvac_nominal_kw, price_rs_per_kwh,
         sell_price_rs_per_kwh, grid_available, occupied, comfort_lower_c, comfort_upper_c.
@@ -218,6 +226,8 @@ class World:
 
             for key, val in (
                 ("outdoor_c", sub_mean(day.outdoor_c)), ("ghi_w_m2", sub_mean(day.ghi_w_m2)),
+                ("facade_irradiance_w_m2", sub_mean(day.facade_irradiance_w_m2)),
+                ("occupancy", sub_mean(day.occupancy)),
                 ("outdoor_humidity_kg_kg", sub_mean(day.outdoor_humidity_kg_kg)),
                 ("ventilation_kg_s", sub_mean(day.ventilation_kg_s)),
                 ("latent_gains_kw", sub_mean(day.latent_gains_kw)),
