@@ -12,6 +12,7 @@ import signal
 import sys
 
 from .cli import _controller_options, controller_help
+from .keys import MAX_BUILDINGS
 from .session import add_zenoh_args, loopback_endpoint, zenoh_options
 
 __all__ = ["add_subcommands"]
@@ -115,7 +116,9 @@ def cmd_record(args) -> int:
             _say(live.describe())
         _say(f"cotwin record: recording site {args.site} into {recorder.path}; Ctrl-C to stop")
 
-    out = run_recorder(path=args.out, site=args.site, live=live, on_ready=ready, **zo)
+    out = run_recorder(path=args.out, site=args.site, live=live, on_ready=ready,
+                       buildings=args.buildings.split(",") if args.buildings else None,
+                       max_buildings=args.max_buildings, summary=args.summary, **zo)
     _print(out, args.json, f"cotwin record: {out['messages']} messages into {out['path']}")
     if not out["messages"]:  # said, and a failure: nothing of site args.site reached the recorder
         _say(f"cotwin record: no message of site {args.site!r} arrived (endpoints: listen {zo['listen']}, connect "
@@ -292,6 +295,11 @@ def add_subcommands(sub, add_controller_args) -> None:
                        description="Record every message of a site into a Rerun recording. Without --listen or "
                        "--connect it joins a `cotwin run` on this machine (on tcp/127.0.0.1:7447).")
     s.add_argument("--out", help="path of the .rrd (default recordings/cotwin-<time>.rrd)")
+    s.add_argument("--buildings", metavar="LIST",
+                   help="record only these buildings (comma-separated ids); messages for others are counted, not kept")
+    s.add_argument("--max-buildings", type=int, default=MAX_BUILDINGS,
+                   help=f"without --buildings: record the first N buildings that show up (default {MAX_BUILDINGS})")
+    s.add_argument("--summary", metavar="FILE", help="write the counts and counters as JSON here at the end")
     s.add_argument("--json", action="store_true")
     add_serve_args(s)
     add_zenoh_args(s, building=False)

@@ -25,10 +25,13 @@ what has been logged whenever that adds a panel (:func:`bridge.blueprint.build_b
 
 from __future__ import annotations
 
+import collections
 import datetime as dt
 import errno
+import json
 import logging
 import math
+import queue
 import socket
 import threading
 import time
@@ -45,9 +48,9 @@ from twin.kpi import band_violation_integral_kh, band_violation_k
 from . import blueprint as bp
 from .blueprint import BARS, PLOT2D, ROLE, SCALARS, STATE, TEXT, E, Logged
 from .events import LANES, BuildingEvents, Event, State
-from .keys import SITE_BUILDING, Keys, parse_key
+from .keys import MAX_BUILDINGS, SITE_BUILDING, Keys, check_id, parse_key
 from .messages import ConfigMsg, MessageError, decode
-from .session import NodeBase
+from .session import PLANT_ROLES, NodeBase, SlotGuard
 
 __all__ = ["run_recorder", "Recorder", "default_recording_path", "APPLICATION_ID", "DEFAULT_GRPC_PORT",
            "DEFAULT_WEB_PORT", "resolve_port", "viewer_urls", "LiveStream"]
@@ -718,6 +721,16 @@ def compact(path: Path, timeout_s: float = 120.0) -> bool:
     return True
 
 
+#: slots a stream may jump ahead before the building's config says how many slots a day holds [slots]
+DEFAULT_WINDOW = 96
+#: after SIGINT/SIGTERM, how long the recorder goes on emptying its queue before it drops the rest [s]
+DRAIN_S = 2.0
+#: how long a building's messages wait for its config (then they are recorded unchecked against the run) [s]
+CONFIG_WAIT_S = 30.0
+#: most messages of one building held while its config is asked for [-]
+HOLD_MAX = 20_000
+
+
 @dataclass(frozen=True)
 class _Token:
     """A liveliness change, queued with the messages."""
@@ -728,55 +741,166 @@ class _Token:
 
 def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", live: LiveStream | None = None,
                  listen=(), connect=(), mode: str | None = "peer", config_timeout_s: float = 5.0,
-                 on_ready=None, zenoh_file: str | None = None, secure: str | None = None) -> dict:
+                 on_ready=None, zenoh_file: str | None = None, secure: str | None = None,
+                 buildings: list[str] | None = None, max_buildings: int = MAX_BUILDINGS,
+                 summary: str | Path | None = None, drain_s: float = DRAIN_S,
+                 config_wait_s: float = CONFIG_WAIT_S) -> dict:
     """Record ``cotwin/<site>/**`` until SIGINT/SIGTERM; returns counts and the path.
 
     ``live``: also serve the recording to viewers (see :class:`LiveStream`); ``on_ready(recorder)`` is
     called once the file and the stream are open.
+
+    Only the ``buildings`` named (else the first ``max_buildings`` that show up) are recorded; messages for
+    any other are counted (``ignored_why.unknown_building``), not recorded. A building's messages wait
+    (at most ``config_wait_s``, :data:`HOLD_MAX` of them) until its config is in, so that they are checked
+    against its zones, horizon and run. Per building and key, slots must go forward
+    (:class:`bridge.session.SlotGuard`): replayed, stale and far-future slots are counted and not recorded,
+    gaps counted as lost slots. After a stop signal the
+    queue is emptied for at most ``drain_s`` seconds; what is left is dropped and counted.
     """
     path = Path(path) if path else default_recording_path()
     if path.suffix != ".rrd":
         raise ValueError(f"a recording path must end in .rrd, got {str(path)!r}")
+    if buildings is not None:
+        buildings = [check_id(b, "building") for b in buildings]
+    if not 1 <= max_buildings <= 100_000:
+        raise ValueError(f"max_buildings must be in 1..100000, got {max_buildings!r}")
     recorder = Recorder(path, live=live)
     node = NodeBase("recorder", site, SITE_BUILDING, list(listen), list(connect), mode, inbox_size=100_000,
-                    zenoh_file=zenoh_file, secure=secure)
+                    inbox_bytes=512 * 2**20, zenoh_file=zenoh_file, secure=secure)
     node.stop.install()
-    asked: set[str] = set()
+    accepted: set[str] = set(buildings or [])
+    guards: dict[str, SlotGuard] = {}
+    asks: queue.Queue = queue.Queue()
+    stats = {"unknown_buildings": 0, "dropped_at_exit": 0}
+    refused_names: set[str] = set()
 
-    def ask_config(prefix: str) -> None:
+    held: dict[str, collections.deque] = {}    # building -> its messages until its config is in
+    held_since: dict[str, float] = {}
+    no_config: set[str] = set()                # buildings that gave no config within config_wait_s
+
+    def ask_config(prefix: str) -> bool:
+        """One short query for a building's config; True once a valid answer is in."""
         info = parse_key(f"{prefix}/config")
         keys = Keys(info.site, info.building)
         try:
             for reply in node.session.get(keys.config, consolidation=zenoh.ConsolidationMode.NONE,
-                                          timeout=config_timeout_s):
+                                          target=zenoh.QueryTarget.ALL,  # every answer, not the nearest only
+                                          timeout=min(config_timeout_s, 1.0)):
                 if reply.ok is None:
                     continue
                 payload = reply.ok.payload.to_bytes()
                 try:
                     cfg = decode(payload, kind="config", site=info.site, building=info.building)
                 except MessageError as e:
-                    node.counters.reject(f"{prefix}/config", str(e), node.role)
+                    node.counters.reject("config_reply", str(e), node.role)
                     recorder.rejected_payload(keys.config, payload, str(e))
                     continue
+                guards[info.building].window = max(86_400 // cfg.slot_s, 1)
                 recorder.config(prefix, payload, cfg)
-                return
+                log.info("record: config of %s in (%s, %d slots)", prefix, cfg.scenario, recorder.runs[prefix][0])
+                return True
         except Exception as e:  # noqa: BLE001 - a config we cannot get is logged, not fatal
             log.warning("record: no config from %s: %s", keys.config, e)
-        asked.discard(prefix)  # try again when the building shows up next
+        return False
 
+    def config_worker() -> None:
+        """One thread asks every building, in turn, until each answers or its time is up (not one thread
+        per building: a flood of made-up buildings must not make thousands)."""
+        while True:
+            prefix, deadline = asks.get()
+            if prefix is None or node.stop:
+                return
+            if not ask_config(prefix) and time.monotonic() < deadline:
+                if asks.empty():
+                    node.stop.wait(0.25)
+                asks.put((prefix, deadline))
+
+    asked: set[str] = set()
+
+    def ask(building: str) -> None:
+        if building not in asked:
+            asked.add(building)
+            asks.put((f"cotwin/{site}/{building}", time.monotonic() + config_wait_s))
+
+    def admitted(building: str) -> bool:
+        if building in accepted:
+            return True
+        if buildings is None and len(accepted) < max_buildings:
+            accepted.add(building)
+            guards[building] = SlotGuard(DEFAULT_WINDOW)
+            return True
+        if building not in refused_names and len(refused_names) < 64:
+            refused_names.add(building)
+            log.warning("record: messages for building %r refused (%s)", building[:64],
+                        "not configured" if buildings is not None else f"more than {max_buildings} buildings")
+        return False
+
+    def _valid(item, info) -> bool:
+        """Whether a payload decodes at all (no context): what does not is rejected at once, not held."""
+        try:
+            decode(item.payload, kind=info.kind, site=info.site, building=info.building, explain=False)
+            return True
+        except MessageError:
+            return False
+
+    def handle(item, info) -> None:
+        prefix = f"cotwin/{info.site}/{info.building}"
+        zones = recorder.zone_names.get(prefix)  # known once the building's config is in
+        slots, horizon = recorder.runs.get(prefix, (None, None))
+        msg = node.decode(item, n_zones=len(zones) if zones else None, slots=slots, horizon=horizon)
+        if msg is None:
+            recorder.rejected_payload(item.key, item.payload, node.counters.last_error.get(info.label, "invalid"))
+            return
+        if node.admit(guards[info.building], info.label, msg, lead=info.kind == "measurement",
+                      same_ok=info.kind == "diagnostics") is None:
+            return
+        recorder.message(item.key, item.payload, msg)
+
+    def release(building: str, until: float | None = None) -> None:
+        q = held.get(building, ())
+        while q and (until is None or time.perf_counter() < until):
+            it = q.popleft()
+            handle(it, parse_key(it.key))
+        if not q:
+            held.pop(building, None)
+            held_since.pop(building, None)
+
+    for b in accepted:
+        guards[b] = SlotGuard(DEFAULT_WINDOW)
+    worker = threading.Thread(target=config_worker, daemon=True, name="record-config")
     with node:
+        worker.start()
         node.subscribe(f"cotwin/{site}/**")
 
         def on_token(sample) -> None:  # through the inbox, in order with the data it follows
-            node.inbox.push(_Token(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+            info = parse_key(str(sample.key_expr))
+            if info is not None and (info.building == SITE_BUILDING or admitted(info.building)):
+                node.inbox.push(_Token(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+                if info.role in PLANT_ROLES and info.building != SITE_BUILDING and \
+                        sample.kind == zenoh.SampleKind.PUT:
+                    ask(info.building)  # the plant is up: its config can be asked before its first message
 
         live_sub = node.session.liveliness().declare_subscriber(f"cotwin/{site}/**", on_token, history=True)
         if on_ready is not None:
             on_ready(recorder)
         t0 = time.perf_counter()
+        t_stop = None
         dropped = 0
         try:
-            while not node.stop or len(node.inbox):
+            while True:
+                if node.stop:
+                    t_stop = t_stop or time.perf_counter()
+                    if (not len(node.inbox) and not held) or time.perf_counter() - t_stop > drain_s:
+                        break
+                for b in list(held):  # a building's held messages go on once its config is in (or will not come)
+                    if f"cotwin/{site}/{b}" in recorder.runs or node.stop or \
+                            time.monotonic() - held_since[b] > config_wait_s:
+                        if f"cotwin/{site}/{b}" not in recorder.runs and b not in no_config:
+                            no_config.add(b)
+                            log.warning("record: no config from %s within %.0f s: recording its messages unchecked "
+                                        "against the run", b, config_wait_s)
+                        release(b, t_stop + drain_s if t_stop is not None else None)
                 item = node.inbox.get(0.2)
                 if node.inbox.dropped > dropped:
                     recorder.dropped(node.inbox.dropped - dropped, node.inbox.dropped)
@@ -787,25 +911,48 @@ def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", live:
                     recorder.liveliness(item.key, item.alive)
                     continue
                 info = parse_key(item.key)
-                if info is None or info.kind in ("alive", "config"):
+                if info is None or info.building == SITE_BUILDING:  # a wildcard, a foreign key: decode counts it
+                    node.decode(item)
                     continue
-                prefix = f"cotwin/{info.site}/{info.building}"
-                zones = recorder.zone_names.get(prefix)  # known once the building's config is in
-                slots, horizon = recorder.runs.get(prefix, (None, None))
-                msg = node.decode(item, n_zones=len(zones) if zones else None, slots=slots, horizon=horizon)
-                if msg is None:
-                    recorder.rejected_payload(item.key, item.payload,
-                                              node.counters.last_error.get(info.label, "invalid"))
+                if not admitted(info.building):
+                    node.counters.received[info.label] += 1
+                    node.counters.ignore(info.label, "unknown_building", node.role, info.building[:64])
+                    stats["unknown_buildings"] = len(refused_names)
                     continue
-                if info.kind != "diagnostics" and prefix not in asked:
-                    asked.add(prefix)
-                    threading.Thread(target=ask_config, args=(prefix,), daemon=True).start()
-                recorder.message(item.key, item.payload, msg)
+                if info.kind in ("alive", "config"):  # tokens and config answers never come as puts
+                    node.counters.received[info.label] += 1
+                    node.counters.ignore(info.label, f"put_on_{info.kind}", node.role)
+                    continue
+                b = info.building
+                if f"cotwin/{site}/{b}" not in recorder.runs and b not in no_config and _valid(item, info):
+                    # before its config the recorder cannot tell the plant's messages from near misses (zones,
+                    # horizon, slots of the run unknown): they wait for it, a bounded backlog
+                    ask(b)
+                    q = held.setdefault(b, collections.deque())
+                    held_since.setdefault(b, time.monotonic())
+                    if len(q) >= HOLD_MAX:
+                        q.popleft()
+                        node.counters.ignore(info.label, "over_capacity", node.role, f"{b}: waiting for its config")
+                    q.append(item)
+                    continue
+                if b in held and f"cotwin/{site}/{b}" in recorder.runs:  # its config came in a moment ago: what
+                    release(b)                                                 # waited goes first, in order
+                handle(item, info)
+            stats["dropped_at_exit"] = sum(len(held.pop(b)) for b in list(held))  # the drain's time ran out
+            stats["no_config"] = sorted(no_config)
+            stats["dropped_at_exit"] += node.inbox.discard()
+            asks.put((None, 0.0))
+            worker.join(2.0)
         finally:
             live_sub.undeclare()
             recorder.close()
     compact(path)
     total = sum(recorder.counts.values())
     log.info("record: %d messages in %.1f s into %s", total, time.perf_counter() - t0, path)
-    return {"path": str(path), "messages": total, "counts": dict(recorder.counts), "rejected": dict(recorder.rejected),
-            "dropped": node.inbox.dropped, "live": live.urls if live else None}
+    out = {"path": str(path), "messages": total, "counts": dict(recorder.counts), "rejected": dict(recorder.rejected),
+           "dropped": node.inbox.dropped, "counters": node.counters.as_dict(), "buildings": sorted(accepted),
+           "live": live.urls if live else None, **stats}
+    if summary:
+        Path(summary).parent.mkdir(parents=True, exist_ok=True)
+        Path(summary).write_text(json.dumps(out))
+    return out

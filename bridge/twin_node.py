@@ -279,7 +279,8 @@ class _Twin:
             return False
         if msg.slot != self.index or self.cmd is not None:
             self.stale_commands += 1
-            self.node.counters.ignored["command"] += 1
+            why = "replayed" if msg.slot == self.index else "stale" if msg.slot < self.index else "future"
+            self.node.counters.ignore("command", why, self.node.role, f"slot {msg.slot} while slot {self.index} runs")
             return False
         self.cmd, self.t_cmd = msg, item.t_wall
         return True
