@@ -148,3 +148,25 @@ def test_solar_gains_hand_computed():
                        wall_solar_absorptance=0.6, roof_u_w_m2k=0.33, roof_solar_absorptance=0.7,
                        h_outside_w_m2k=10.0)
     assert_allclose(solar_gains_kw(np.array([[500.0]]), np.array([800.0]), b), [[0.6438]], rtol=1e-12)
+
+
+def test_heat_balance_is_the_plants_zone_dynamics_numerically_and_symbolically(params):
+    """The continuous-time balance the calibration integrates equals C (A T + b) of the plant's exact step
+    for any state and inputs, as numbers and as a CasADi expression."""
+    import casadi as ca
+
+    from twin.zones import zone_heat_balance_kw, zone_input_k_s
+
+    b, h = params.building, params.hvac
+    rng = np.random.default_rng(3)
+    t, m, q = rng.uniform(20, 32, 7), rng.uniform(0.05, 0.4, 7), rng.uniform(-1, 3, 7)
+    tout = 34.0
+    plant = (zone_system(m[None], b, h)[0] @ t + zone_input_k_s(np.array([tout]), m[None], q[None], b, h)[0])
+    assert_allclose(zone_heat_balance_kw(t, m, tout, q, b, h) / b.capacitance_kj_k, plant, rtol=1e-12)
+    ts, ms = ca.SX.sym("t", 7), ca.SX.sym("m", 7)
+    f = ca.Function("f", [ts, ms], [zone_heat_balance_kw(ts, ms, tout, ca.DM(q), b, h)])
+    assert_allclose(np.asarray(f(t, m)).ravel() / b.capacitance_kj_k, plant, rtol=1e-12)
+    # the calibration's multipliers act where they should: interior walls x2 changes only the exchange
+    two = zone_heat_balance_kw(t, m, tout, q, b, h, interior_scale=2.0) - zone_heat_balance_kw(t, m, tout, q, b, h)
+    k = b.ua_interior_kw_k
+    assert_allclose(two, k @ t - k.sum(axis=1) * t, rtol=1e-12)

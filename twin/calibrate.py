@@ -56,7 +56,7 @@ import numpy as np
 
 from .forecast import gain_parts_kw
 from .params import PlantParams
-from .zones import BuildingParams, zone_step
+from .zones import BuildingParams, zone_heat_balance_kw, zone_step
 
 __all__ = ["CalibrationData", "CalibrationResult", "ParameterEstimate", "PARAMETER_GROUPS", "identify",
            "predict_one_slot", "predict_open_loop", "validate", "fit_hvac", "calibrated_params", "drop_stuck",
@@ -263,14 +263,9 @@ def _slot_function(bare: BuildingParams, hvac, slot_s: float):
     lam = s[2 * n]
     sa = s[2 * n + 1:3 * n + 1]
     gi = s[3 * n + 1:4 * n + 1]
-    kint = bare.ua_interior_kw_k
-    uag = bare.ua_ground_kw_k
-    cp, tc, tg = hvac.supply_cp_kj_kg_k, hvac.coil_leaving_c, bare.ground_temperature_c
-
     def f(t):
-        inter = lam * (ca.mtimes(ca.DM(kint), t) - ca.DM(kint.sum(axis=1)) * t)
-        heat = ua * (tout - t) + ca.DM(uag) * (tg - t) + inter + cp * m * (tc - t) + sa * qs + gi * qi
-        return heat / c
+        return zone_heat_balance_kw(t, m, tout, sa * qs + gi * qi, bare, hvac, ua_exterior_kw_k=ua,
+                                    interior_scale=lam) / c
 
     h = float(slot_s) / RK4_STEPS
     x = T

@@ -303,6 +303,32 @@ def heat_input_kw(outdoor_c, gains_kw, building: BuildingParams):
             + gains_kw)
 
 
+def zone_heat_balance_kw(temperature_c, flow_kg_s, outdoor_c, gains_kw, building: BuildingParams, hvac: HvacParams,
+                         ua_exterior_kw_k=None, interior_scale=1.0):
+    """Net heat into each zone of one building, C dT/dt: ua (T_out - T) + ua_g (T_g - T) + s sum_j ua_ij (T_j - T)
+    + c_p mdot (T_c - T) + Q. [kW]
+
+    The zone balance as the continuous-time right-hand side, for a consumer that integrates it itself (the
+    calibration's multiple shooting): numpy vectors (n,) or CasADi column symbols (n, 1), with the exterior
+    conductances ``ua_exterior_kw_k`` (default the building's) and a factor ``interior_scale`` on the
+    interior walls given as numbers or symbols (what a calibration estimates). The plant's exact step
+    (:func:`zone_system`, :func:`zone_input_k_s`) is this balance divided by C.
+    """
+    ua = building.ua_exterior_kw_k if ua_exterior_kw_k is None else ua_exterior_kw_k
+    kint = building.ua_interior_kw_k
+    t = temperature_c
+    if isinstance(t, np.ndarray):
+        exchange = kint @ t - kint.sum(axis=1) * t
+        ground = building.ua_ground_kw_k
+    else:  # a CasADi symbol
+        import casadi as ca
+
+        exchange = ca.mtimes(ca.DM(kint), t) - ca.DM(kint.sum(axis=1)) * t
+        ground = ca.DM(building.ua_ground_kw_k)
+    return (ua * (outdoor_c - t) + ground * (building.ground_temperature_c - t) + interior_scale * exchange
+            + hvac.supply_cp_kj_kg_k * flow_kg_s * (hvac.coil_leaving_c - t) + gains_kw)
+
+
 def zone_system(flow_kg_s: np.ndarray, building: BuildingParams, hvac: HvacParams) -> np.ndarray:
     """System matrix A of the zone network for given airflows, dT/dt = A T + b. [1/s]
 
