@@ -8,7 +8,8 @@ publishes the command of slot k and its diagnostics (act time, status, the contr
 predicted trajectories under keys ending ``_plan``).
 
 Waiting for the estimate: at most ``estimate_wait_s`` after the measurement, and not at all while the
-estimator's liveliness token is absent -- then the measurement is used (the readings, with a missing
+estimator's liveliness token is absent (except in the first ``estimate_wait_s`` of a run before any
+estimator was seen: its token may still be on its way) -- then the measurement is used (the readings, with a missing
 one replaced by its last valid value) and the diagnostics say ``source: measurement``. A controller that
 raises, or returns a non-finite command, is answered with its safe setpoints and ``status: error``.
 A measurement marked ``final`` gets no command. A measurement of slot 0 after later slots means a new
@@ -114,6 +115,7 @@ def _serve(node: NodeBase, ctrl, controller: str, seed: int, source: str, sc: Sc
                  "act_ms_max": 0.0, "resets": 0, "skipped_slots": 0, "model": sc.model_source}
         node.extra_diagnostics = stats
         warned_short = False
+        seen_estimator, t_first_ready = False, None
         guard = SlotGuard(sc.params.slots_per_day)
         while not node.stop:
             wait = 0.5
@@ -169,8 +171,15 @@ def _serve(node: NodeBase, ctrl, controller: str, seed: int, source: str, sc: Sc
                 pending.clear()
                 continue
             use_estimate = source == "estimate" and s.e is not None
-            if source == "estimate" and s.e is None and node.alive("estimator") and \
-                    time.perf_counter() < s.t_ready + estimate_wait_s:
+            seen_estimator = seen_estimator or s.e is not None or node.alive("estimator")
+            if t_first_ready is None:
+                t_first_ready = s.t_ready
+            now = time.perf_counter()
+            # at start-up the estimator's token may not have reached this process yet: the first slots
+            # wait for it as well (at most estimate_wait_s in all, not per slot)
+            starting = not seen_estimator and now < t_first_ready + estimate_wait_s
+            if source == "estimate" and s.e is None and (node.alive("estimator") or starting) and \
+                    now < s.t_ready + estimate_wait_s:
                 continue  # the estimate of this slot is on its way
             act(node, ctrl, controller, s, use_estimate, filler, horizon, stats)
             if s.f.horizon < horizon and not warned_short:

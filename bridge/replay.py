@@ -78,14 +78,19 @@ class ReplayOptions:
 def compare_commands(old: dict[int, CommandMsg], new: dict[int, CommandMsg]) -> dict:
     """Slot by slot: how many commands match exactly, and the largest difference."""
     both = sorted(set(old) & set(new))
-    equal, worst = 0, 0.0
+    equal, worst, same_source, equal_same_source = 0, 0.0, 0, 0
     for k in both:
         a, b = old[k], new[k]
         d = max([abs(x - y) for x, y in zip(a.flow_kg_s, b.flow_kg_s, strict=True)] +
                 [abs(a.battery_kw - b.battery_kw), abs(a.dg_kw - b.dg_kw)])
         worst = max(worst, d)
         equal += d == 0.0
-    return {"compared": len(both), "equal": equal, "max_abs_diff": worst, "missing": sorted(set(old) - set(new))}
+        if a.source == b.source:  # both from an estimate, or both from the readings
+            same_source += 1
+            equal_same_source += d == 0.0
+    return {"compared": len(both), "equal": equal, "max_abs_diff": worst, "missing": sorted(set(old) - set(new)),
+            "same_source": same_source, "equal_same_source": equal_same_source,
+            "source_differs": [k for k in both if old[k].source != new[k].source]}
 
 
 def replay(opts: ReplayOptions) -> dict:
