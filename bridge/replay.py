@@ -78,7 +78,7 @@ class ReplayOptions:
 def compare_commands(old: dict[int, CommandMsg], new: dict[int, CommandMsg]) -> dict:
     """Slot by slot: how many commands match exactly, and the largest difference."""
     both = sorted(set(old) & set(new))
-    equal, worst, same_source, equal_same_source = 0, 0.0, 0, 0
+    equal, worst, equal_same_source, source_differs = 0, 0.0, 0, []
     for k in both:
         a, b = old[k], new[k]
         d = max([abs(x - y) for x, y in zip(a.flow_kg_s, b.flow_kg_s, strict=True)] +
@@ -86,11 +86,12 @@ def compare_commands(old: dict[int, CommandMsg], new: dict[int, CommandMsg]) -> 
         worst = max(worst, d)
         equal += d == 0.0
         if a.source == b.source:  # both from an estimate, or both from the readings
-            same_source += 1
             equal_same_source += d == 0.0
+        else:
+            source_differs.append(k)
     return {"compared": len(both), "equal": equal, "max_abs_diff": worst, "missing": sorted(set(old) - set(new)),
-            "same_source": same_source, "equal_same_source": equal_same_source,
-            "source_differs": [k for k in both if old[k].source != new[k].source]}
+            "same_source": len(both) - len(source_differs), "equal_same_source": equal_same_source,
+            "source_differs": source_differs}
 
 
 def replay(opts: ReplayOptions) -> dict:
