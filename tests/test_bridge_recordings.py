@@ -130,3 +130,23 @@ def test_run_falls_back_to_the_rule_when_the_default_controller_cannot_be_built(
     monkeypatch.delitem(registry.CONTROLLERS, DEFAULT_CONTROLLER)
     name, horizon, note = resolve_controller(DEFAULT_CONTROLLER, {}, load_scenario("kolkata-summer").params)
     assert name == FALLBACK_CONTROLLER and "not available" in note and horizon == 48
+
+
+def test_compare_commands_by_hand():
+    """Three slots: equal from the same source, different from the same source (0.3 kg/s off), and
+    different because one was made from the readings; slot 3 missing from the new run."""
+    import datetime as dt
+
+    from bridge.messages import CommandMsg, header_for
+    from bridge.replay import compare_commands
+
+    def cmd(k, flow, source):
+        return CommandMsg(**header_for("s", "b1", dt.date(2024, 5, 20), k, k, 1800, dt.date(2024, 5, 20)),
+                          flow_kg_s=[flow, 0.1], battery_kw=0.0, dg_kw=0.0, source=source)
+
+    old = {0: cmd(0, 0.5, "estimate"), 1: cmd(1, 0.5, "estimate"), 2: cmd(2, 0.5, "estimate"),
+           3: cmd(3, 0.5, "estimate")}
+    new = {0: cmd(0, 0.5, "estimate"), 1: cmd(1, 0.8, "estimate"), 2: cmd(2, 0.6, "measurement")}
+    v = compare_commands(old, new)
+    assert v == {"compared": 3, "equal": 1, "max_abs_diff": pytest.approx(0.3), "missing": [3], "same_source": 2,
+                 "equal_same_source": 1, "source_differs": [2]}
