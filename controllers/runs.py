@@ -258,12 +258,23 @@ def agent_task(agent: str) -> tuple[str, str, dict]:
     return module, task, fields
 
 
+def outage_reserve_default(scenario) -> bool:
+    """The default of the task's ``outage_reserve`` for training on ``scenario`` (a name, a path or a
+    :class:`twin.scenario.Scenario`): on when the scenario has outages and announces them, else off (the
+    task every agent trained on a scenario without outages has)."""
+    from twin.scenario import Scenario, load_scenario
+
+    sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    return bool(sc.outages) and bool(sc.forecast.outages_announced)
+
+
 def run_train(agent: str = "ddpg", scenario: str = "kolkata-summer", episodes: int | None = None, seed: int = 1,
               out: str | None = None, preset: str = "default", algo: str | None = None, progress: bool = False,
               test_days: int | None = None, empc_factory=None, on_eval=None, **overrides) -> dict:
     """Train ``agent`` (ddpg, td3, combo or combo-priced) and write the run folder ``out``; returns the summary
     dict (with the trained ``actor``). ``overrides``: hyperparameters by name, task fields as ``task_<name>``
-    (they win over the agent's own task fields)."""
+    (they win over the agent's own task fields; ``task_outage_reserve`` defaults to
+    :func:`outage_reserve_default`)."""
     import importlib
 
     module, task, task_fields = agent_task(agent)
@@ -273,6 +284,8 @@ def run_train(agent: str = "ddpg", scenario: str = "kolkata-summer", episodes: i
         module = algo
     alg = importlib.import_module(f"{__package__}.{module}")
     over = {f"task_{k}": v for k, v in task_fields.items()}
+    if outage_reserve_default(scenario):  # the outage reserve is the task wherever outages are announced
+        over["task_outage_reserve"] = True
     over.update({k: v for k, v in overrides.items() if v is not None})
     if episodes is not None:
         over["episodes"] = episodes

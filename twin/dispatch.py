@@ -1,21 +1,25 @@
 """Documented dispatch rules that a supervisor may delegate to: the generator rule of the rule-based
 controller, which the learning tasks' action maps (``twin/tasks.py``) also apply, so that the rule is
-written once (``controllers/rule.py`` and the environment both call :func:`generator_rule_kw`).
+written once (``controllers/rule.py`` and the environment both call :func:`generator_rule_kw`), and the
+outage reserve: a floor under the battery's SOC that rises ahead of an announced outage so that the battery
+holds the energy the outage is forecast to need (:func:`outage_reserve_soc`, :func:`reserve_power_kw`).
+Both read announced outages only (the forecast), never the outage as it will happen.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .battery import feasible_power_kw
+from .battery import _power_for_delta_kw, feasible_power_kw, stored_energy_kwh
 
-__all__ = ["generator_rule_kw", "GENERATOR_SOC_ON"]
+__all__ = ["generator_rule_kw", "GENERATOR_SOC_ON", "outage_reserve_soc", "reserve_power_kw"]
 
 #: SOC below which the rule spares the battery and runs the set for the whole net load [-]
 GENERATOR_SOC_ON = 0.3
 
 
-def generator_rule_kw(soc, grid_available, net_kw, params, soc_on: float = GENERATOR_SOC_ON) -> np.ndarray:
+def generator_rule_kw(soc, grid_available, net_kw, params, soc_on: float = GENERATOR_SOC_ON,
+                      need_kwh=None) -> np.ndarray:
     """The generator command of the rule [kW], vectorised over buildings.
 
     Off while the grid is up. Islanded, the battery carries the net load while it can; the set runs when
@@ -36,6 +40,11 @@ def generator_rule_kw(soc, grid_available, net_kw, params, soc_on: float = GENER
     params : PlantParams
     soc_on : float
         SOC below which the set carries the whole net load. [-]
+    need_kwh : array (B,), optional
+        Energy the rest of the announced outage is forecast to ask of the battery, this slot included
+        (:func:`outage_reserve_soc`'s ``need_kwh`` while islanded). Given, the battery is spared below
+        ``soc_on`` only when what it can deliver falls short of it: a battery that can carry the outage to
+        its end is not spared by burning fuel at the set's minimum load. [kWh]
     """
     soc = np.asarray(soc, float)
     net = np.asarray(net_kw, float)
@@ -45,6 +54,62 @@ def generator_rule_kw(soc, grid_available, net_kw, params, soc_on: float = GENER
     battery_can_kw = np.maximum(-lo, 0.0)  # what the battery can deliver over the slot
     short = net - np.where(soc >= soc_on, battery_can_kw, 0.0)
     spare = (soc < soc_on) & (net >= ds.min_kw)
+    if need_kwh is not None:
+        bt = params.battery
+        e_free = stored_energy_kwh(soc * bt.capacity_kwh, 0.0, 0.0, bt, float(params.slot_s))
+        usable_kwh = bt.discharge_efficiency * (e_free - bt.soc_min * bt.capacity_kwh)
+        spare &= usable_kwh < np.asarray(need_kwh, float)
     cmd = np.where(net > battery_can_kw, np.clip(short, ds.min_kw, ds.rated_kw),
                    np.where(spare, np.clip(net, ds.min_kw, ds.rated_kw), 0.0))
     return np.where(grid, 0.0, cmd)
+
+
+def outage_reserve_soc(slots_to_outage, need_kwh, params, ramp_kw) -> np.ndarray:
+    """The SOC the battery should hold ``slots_to_outage`` slots before an announced outage starts [-],
+    vectorised over buildings.
+
+    ``need_kwh`` is what the outage is forecast to ask of the battery at the bus; the battery must hold it
+    above its floor when the grid goes out: ``soc_res = soc_min + need / (eta_dis capacity)``, at most
+    ``soc_max``. Earlier, the floor is what charging at ``ramp_kw`` from it would still bring to ``soc_res``
+    in time, ``soc_res - slots_to_outage * slot_h * eta_ch * ramp_kw / capacity``, and never below
+    ``soc_min``: it rises from the battery's own floor at ``ramp_kw`` towards the outage. No outage
+    announced (``slots_to_outage`` inf) or nothing needed: ``soc_min``. Once the outage has begun the
+    reserve is there to be spent: the caller applies no floor while islanded.
+
+    Parameters
+    ----------
+    slots_to_outage : array (B,)
+        Slots from the moment the floor is for to the start of the next announced outage (inf: none). [slots]
+    need_kwh : array (B,)
+        Energy the outage is forecast to need from the battery at the bus. [kWh]
+    params : PlantParams
+    ramp_kw : float
+        Charging power the floor's rise assumes. [kW]
+    """
+    bt = params.battery
+    n = np.asarray(slots_to_outage, float)
+    need = np.maximum(np.asarray(need_kwh, float), 0.0)
+    soc_res = np.minimum(bt.soc_min + need / (bt.discharge_efficiency * bt.capacity_kwh), bt.soc_max)
+    finite = np.isfinite(n)
+    rise = np.where(finite, np.maximum(n, 0.0), 0.0) * params.slot_h * bt.charge_efficiency * ramp_kw / bt.capacity_kwh
+    return np.where(finite, np.maximum(soc_res - rise, bt.soc_min), bt.soc_min)
+
+
+def reserve_power_kw(soc, floor_soc, params) -> np.ndarray:
+    """The lowest bus power [kW] (+ charging) that ends the slot at SOC ``floor_soc`` or above: negative (a
+    discharge the floor allows) when the SOC is above the floor, positive (the charge it asks for, at most
+    the charge limit) when below. A battery command ``max(command, reserve_power_kw(...))`` keeps the floor.
+
+    Parameters
+    ----------
+    soc : array (B,)
+        SOC now. [-]
+    floor_soc : array (B,)
+        SOC the slot must end at or above. [-]
+    params : PlantParams
+    """
+    bt = params.battery
+    dt_s = float(params.slot_s)
+    e_free = stored_energy_kwh(np.asarray(soc, float) * bt.capacity_kwh, 0.0, 0.0, bt, dt_s)
+    p = _power_for_delta_kw(np.asarray(floor_soc, float) * bt.capacity_kwh - e_free, bt, dt_s / 3600.0)
+    return np.minimum(p, bt.max_charge_kw)

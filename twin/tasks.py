@@ -49,7 +49,7 @@ from dataclasses import asdict, dataclass, fields
 import numpy as np
 
 from .battery import deliverable_kwh
-from .dispatch import generator_rule_kw
+from .dispatch import generator_rule_kw, outage_reserve_soc, reserve_power_kw
 from .forecast import Forecast
 from .hvac import hvac_power_kw
 from .interface import Observation
@@ -130,6 +130,17 @@ class TaskConfig:
     empc_energy: str = "kwh"
     """combo: the eMPC's energy term, ``kwh`` (the paper's) or ``priced`` (each slot's energy weighted by its
     forecast price relative to the horizon's mean). [-]"""
+    outage_reserve: bool = False
+    """Outage-aware battery map and generator rule: ahead of an announced outage the battery's SOC is kept
+    above a floor that rises (at ``outage_reserve_ramp_kw``) to what the outage is forecast to need
+    (:func:`twin.dispatch.outage_reserve_soc`: forecast load and PV over the outage, the HVAC at the last
+    slot's power, times ``outage_reserve_margin``); islanded, the set spares the battery only when it
+    cannot carry the rest of the announced outage. Off: neither (the agents shipped for scenarios without
+    outages). [-]"""
+    outage_reserve_ramp_kw: float = 7.5
+    """Charging power the reserve floor's rise ahead of an outage assumes. [kW]"""
+    outage_reserve_margin: float = 1.0
+    """Factor on the outage's forecast energy need the reserve holds. [-]"""
 
     def __post_init__(self) -> None:
         for name, allowed in (("task", ("pure", "combo")), ("layout", ("central", "zone")),
@@ -147,6 +158,9 @@ class TaskConfig:
                 raise ValueError(f"task.{name} must be > 0, got {getattr(self, name)}")
         if not 0.0 < self.shaping_gamma <= 1.0:
             raise ValueError(f"task.shaping_gamma must be in (0, 1], got {self.shaping_gamma}")
+        for name in ("outage_reserve_ramp_kw", "outage_reserve_margin"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"task.{name} must be > 0, got {getattr(self, name)}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -286,6 +300,28 @@ def weather_values(obs: Observation, fc: Forecast) -> np.ndarray:
                     + [fc.pv_kw[0], np.mean(fc.pv_kw[:_slots(fc, 2)]), fc.non_hvac_kw[0]])
 
 
+#: HVAC powers at which :func:`outage_outlook` tabulates an outage's energy need [kW]
+OUTAGE_HVAC_KW = (0.0, 2.0, 4.0, 6.0, 8.0, 10.0, 15.0, 20.0, 30.0)
+
+
+def outage_outlook(fc: Forecast) -> np.ndarray:
+    """[slots until the next announced outage (0: islanded now, inf: none in the forecast), then the energy
+    it is forecast to need at the bus with the HVAC at each power of :data:`OUTAGE_HVAC_KW` [kWh]]: the sum
+    over its slots (from now, if islanded now) of ``max(0, non-HVAC load + HVAC - PV) slot_h``, forecasts
+    only. The need is convex in the HVAC power, so interpolating the table over-estimates it, never less."""
+    grid = np.asarray(fc.grid_available, bool)
+    out = np.nonzero(~grid)[0]
+    if not out.size:
+        return np.concatenate([[INF], np.zeros(len(OUTAGE_HVAC_KW))])
+    start = int(out[0])
+    up = np.nonzero(grid[start:])[0]
+    end = start + (int(up[0]) if up.size else grid.size - start)
+    base = np.asarray(fc.non_hvac_kw[start:end], float) - np.asarray(fc.pv_kw[start:end], float)
+    slot_h = fc.slot_s / 3600.0
+    need = [float(np.maximum(base + h, 0.0).sum() * slot_h) for h in OUTAGE_HVAC_KW]
+    return np.concatenate([[float(start)], need])
+
+
 def next_band(fc: Forecast) -> tuple[float, float]:
     """Comfort band at the end of this slot (the next slot's band, which the zones must meet). [C]"""
     k = 1 if fc.horizon > 1 else 0
@@ -367,7 +403,7 @@ class Task:
         s = np.array([obs.price_rs_per_kwh, obs.outdoor_temperature_c, obs.comfort_lower_c, obs.comfort_upper_c,
                       lo, hi, fc.non_hvac_kw[0], fc.pv_kw[0], float(obs.grid_available), obs.time_of_day_h])
         return np.concatenate([s, np.asarray(fc.gains_kw[0], float), price_outlook(fc), weather_values(obs, fc),
-                               time_values(obs, fc)])
+                               time_values(obs, fc), outage_outlook(fc)])
 
     def _exo_parts(self, exo: np.ndarray):
         """(scalars by name, gains (B, n), outlook (B, 32), weather (B, 7), time (B, 7))."""
@@ -376,6 +412,13 @@ class Task:
         b = a + _N_OUTLOOK
         c = b + _N_WEATHER
         return exo[:, :ns], exo[:, ns:a], exo[:, a:b], exo[:, b:c], exo[:, c:c + _N_TIME]
+
+    def _outage(self, ctx: Context) -> tuple[np.ndarray, np.ndarray]:
+        """(slots until the next announced outage (B,), its forecast energy need at the bus (B,) [kWh]) with
+        the HVAC at the last slot's power, times ``outage_reserve_margin``."""
+        tab = ctx.exo[:, -(1 + len(OUTAGE_HVAC_KW)):]
+        need = np.array([np.interp(h, OUTAGE_HVAC_KW, row[1:]) for h, row in zip(ctx.hvac_kw, tab, strict=True)])
+        return tab[:, 0], need * self.cfg.outage_reserve_margin
 
     def observe(self, ctx: Context) -> np.ndarray:
         """(B, *obs_shape) float32 observations, normalised if ``cfg.normalize``."""
@@ -412,7 +455,15 @@ class Task:
         if self.cfg.battery_mode == "net_load":
             net = np.maximum(0.0, ctx.hvac_kw + s[:, _IX["non_hvac"]] - s[:, _IX["pv"]])
             discharge = np.where(s[:, _IX["grid"]] > 0.5, np.minimum(net, bt.max_discharge_kw), discharge)
-        return np.where(a >= 0, a * bt.max_charge_kw, a * discharge)
+        p = np.where(a >= 0, a * bt.max_charge_kw, a * discharge)
+        if self.cfg.outage_reserve:  # keep the SOC above the floor that rises ahead of an announced outage
+            n, need = self._outage(ctx)
+            ahead = (s[:, _IX["grid"]] > 0.5) & (n >= 1)  # the slot ends n - 1 slots before the outage
+            floor = outage_reserve_soc(np.where(ahead, n - 1.0, np.inf), need, self.params,
+                                       self.cfg.outage_reserve_ramp_kw)
+            ahead &= floor > bt.soc_min  # the floor acts once it has risen above the battery's own
+            p = np.where(ahead, np.maximum(p, reserve_power_kw(ctx.soc, floor, self.params)), p)
+        return p
 
     def _generator_kw(self, flow: np.ndarray, ctx: Context) -> np.ndarray:
         """The generator by the documented rule, on the net load these airflows make at the zones'
@@ -423,7 +474,8 @@ class Task:
             return np.zeros(len(grid))
         fan, ch = hvac_power_kw(ctx.temperature_c, flow, s[:, _IX["outdoor"]], self.params.hvac)
         net = s[:, _IX["non_hvac"]] + fan + ch - s[:, _IX["pv"]]
-        return generator_rule_kw(ctx.soc, grid, net, self.params)
+        need = self._outage(ctx)[1] if self.cfg.outage_reserve else None
+        return generator_rule_kw(ctx.soc, grid, net, self.params, need_kwh=need)
 
     # ---- reward ----
     def potential(self, soc: np.ndarray, exo: np.ndarray) -> np.ndarray:

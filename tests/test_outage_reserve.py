@@ -1,0 +1,89 @@
+"""The outage reserve (twin/dispatch.py, task option ``outage_reserve``): the SOC floor rises ahead of an
+announced outage and not otherwise, the generator spares the battery only when it cannot carry the rest of
+the outage, and training on a scenario with announced outages turns it on."""
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from twin.dispatch import generator_rule_kw, outage_reserve_soc, reserve_power_kw
+from twin.env import MicrogridEnv
+from twin.scenario import load_scenario
+
+
+@pytest.fixture(scope="module")
+def outage():
+    return load_scenario("kolkata-outage")
+
+
+def test_reserve_floor_by_hand(params):
+    # 30 kWh, SOC in [0.05, 0.95], 95 % each way; 9.5 kWh needed at the bus: 10 kWh stored above the floor
+    need = np.array([9.5, 9.5, 9.5, 9.5, 100.0, 0.0])
+    n = np.array([0.0, 2.0, 10.0, np.inf, 0.0, 0.0])
+    got = outage_reserve_soc(n, need, params, 7.5)
+    res = 0.05 + 10.0 / 30.0
+    # 2 slots ahead: 2 x 0.5 h x 0.95 x 7.5 kW / 30 kWh = 0.2375 lower; 10 slots: below the battery's floor;
+    # none announced: the floor; a need beyond the battery: full; nothing needed: the floor
+    assert_allclose(got, [res, res - 0.2375, 0.05, 0.05, 0.95, 0.05], rtol=1e-12)
+
+
+def test_reserve_power_by_hand(params):
+    d = (1.0 - 0.0004) ** 0.5  # self-discharge over the slot
+    soc = np.array([0.30, 0.90, 0.10])
+    floor = np.array([0.50, 0.50, 0.95])
+    got = reserve_power_kw(soc, floor, params)
+    charge = (0.50 * 30 - d * 0.30 * 30) / (0.95 * 0.5)        # 6 kWh (and self-discharge) in half an hour
+    discharge = (0.50 * 30 - d * 0.90 * 30) * 0.95 / 0.5       # down to the floor, delivered at the bus
+    assert_allclose(got, [charge, discharge, 15.0], rtol=1e-12)  # far below the floor: the charge limit
+    assert got[0] > 12.0 and got[1] < -20.0
+
+
+def test_generator_spares_the_battery_only_when_it_cannot_carry_the_outage(params):
+    soc = np.array([0.25, 0.25, 0.25])
+    grid = np.array([False, False, True])
+    net = np.array([8.0, 8.0, 8.0])
+    # SOC 0.25 holds 0.2 x 30 x 0.95 = 5.7 kWh at the bus above its floor
+    got = generator_rule_kw(soc, grid, net, params, need_kwh=np.array([5.0, 6.0, 6.0]))
+    assert_allclose(got, [0.0, 8.0, 0.0])  # carries 5 kWh to the end; cannot carry 6: spared; grid up: off
+    assert_allclose(generator_rule_kw(soc, grid, net, params), [8.0, 8.0, 0.0])  # without the need: spared
+
+
+def _run(sc, date, **options):
+    env = MicrogridEnv(sc, split="test", **options)
+    env.reset(options={"date": date})
+    action = np.zeros(env.action_space.shape, np.float32)
+    action[:, 0] = -1.0  # discharge all the net load it can, all day
+    rows = []
+    for _ in range(48):
+        _, _, _, trunc, info = env.step(action)
+        rows.append((info["soc"], info["battery_command_kw"], info["dg_fuel_l"]))
+        if trunc:
+            break
+    return np.array(rows, float)
+
+
+def test_reserve_rises_before_an_announced_outage_and_not_otherwise(outage):
+    # 22 May: the grid is out 15:00-19:00 (slots 30-37); an agent that discharges all day
+    off = _run(outage, "2024-05-22")
+    on = _run(outage, "2024-05-22", outage_reserve=True)
+    assert off[29, 0] < 0.1  # without the reserve the battery is empty when the grid goes out
+    assert on[29, 0] > 0.6   # with it the battery holds the 4 h outage's need (the SOC at the end of 14:30-15:00)
+    assert on[37, 2] + on[30:37, 2].sum() < off[30:38, 2].sum()  # less fuel through the outage
+    # in the morning, hours before the floor starts rising, the agent's commands pass unchanged
+    assert_allclose(on[:12], off[:12], rtol=0, atol=0)
+    # a day with no outage: nothing changes all day
+    assert_allclose(_run(outage, "2024-05-21", outage_reserve=True), _run(outage, "2024-05-21"), rtol=0, atol=0)
+
+
+def test_reserve_reads_the_announcement_not_the_outage(outage):
+    unannounced = outage.with_overrides(forecast={"outages_announced": False})
+    got = _run(unannounced, "2024-05-22", outage_reserve=True)
+    assert got[29, 0] < 0.1  # the same outage, not announced: no reserve (the floor sees forecasts only)
+
+
+def test_training_on_announced_outages_turns_the_reserve_on(outage):
+    from controllers.runs import outage_reserve_default
+
+    assert outage_reserve_default("kolkata-outage") and outage_reserve_default(outage)
+    assert not outage_reserve_default("kolkata-summer") and not outage_reserve_default("paper")
+    assert not outage_reserve_default(outage.with_overrides(forecast={"outages_announced": False}))
