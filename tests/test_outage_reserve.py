@@ -69,6 +69,8 @@ def test_reserve_rises_before_an_announced_outage_and_not_otherwise(outage):
     assert off[29, 0] < 0.1  # without the reserve the battery is empty when the grid goes out
     assert on[29, 0] > 0.6   # with it the battery holds the 4 h outage's need (the SOC at the end of 14:30-15:00)
     assert on[37, 2] + on[30:37, 2].sum() < off[30:38, 2].sum()  # less fuel through the outage
+    # through the outage the reserve is spent: the agent's discharge command (15 kW islanded) passes
+    assert_allclose(on[30:38, 1], -15.0, rtol=0, atol=1e-12)
     # in the morning, hours before the floor starts rising, the agent's commands pass unchanged
     assert_allclose(on[:12], off[:12], rtol=0, atol=0)
     # a day with no outage: nothing changes all day
@@ -87,3 +89,51 @@ def test_training_on_announced_outages_turns_the_reserve_on(outage):
     assert outage_reserve_default("kolkata-outage") and outage_reserve_default(outage)
     assert not outage_reserve_default("kolkata-summer") and not outage_reserve_default("paper")
     assert not outage_reserve_default(outage.with_overrides(forecast={"outages_announced": False}))
+
+
+def test_outage_outlook_and_its_need_by_hand(outage):
+    import datetime as dt
+
+    from twin.tasks import Context
+
+    env = MicrogridEnv(outage, split="test", outage_reserve=True)
+    task = env.core.task
+    exo = env.core._exo_rows([dt.date(2024, 5, 22)] * 3, 0)  # midnight; the outage is 15:00-19:00
+    ctx = Context(np.full((3, 7), 25.0), np.full(3, 0.5), np.array([0.0, 20.0, 30.0]), exo)
+    n, need = task._outage(ctx)
+    assert_allclose(n, 30.0)  # 15 h ahead, in slots
+    # with the HVAC at 20 and at 30 kW the load exceeds the PV in every outage slot: 10 kW more for 4 h
+    assert_allclose(need[2] - need[1], 40.0, rtol=1e-12)
+    assert 0.0 <= need[0] < need[1]
+    none = env.core._exo_rows([dt.date(2024, 5, 21)], 0)  # no outage that day nor the next morning
+    n0, need0 = task._outage(Context(np.full((1, 7), 25.0), np.full(1, 0.5), np.array([10.0]), none))
+    assert np.isinf(n0[0]) and need0[0] == 0.0
+
+
+def test_combos_priced_empc_sees_an_announced_outages_kwh_at_the_fuel_cost(outage):
+    from drl_fakes import FakeEmpc
+
+    from twin.diesel import marginal_fuel_cost_rs_per_kwh
+
+    seen = {}
+
+    class Recording(FakeEmpc):
+        def act(self, observation, forecast):
+            seen.setdefault("price", np.array(forecast.price_rs_per_kwh, float))
+            seen.setdefault("grid", np.array(forecast.grid_available, bool))
+            return super().act(observation, forecast)
+
+    prices = {}
+    for on in (False, True):
+        seen.clear()
+        env = MicrogridEnv(outage, split="test", task="combo", empc_energy="priced", outage_reserve=on,
+                           empc_factory=lambda cfg: Recording(cfg))
+        env.reset(options={"date": "2024-05-22"})
+        env.step(np.zeros(env.action_space.shape, np.float32))
+        prices[on] = seen["price"]
+    out = ~seen["grid"]
+    assert out.sum() == 8  # 15:00-19:00, seen from midnight
+    fuel = marginal_fuel_cost_rs_per_kwh(outage.params.diesel)
+    assert fuel > 20.0 and prices[False][out].max() < fuel  # the grid's price is below the fuel's
+    assert_allclose(prices[True][out], fuel, rtol=1e-12)
+    assert_allclose(prices[True][~out], prices[False][~out], rtol=0, atol=0)

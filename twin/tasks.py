@@ -43,12 +43,14 @@ coming 24 h's mean price (Ng, Harada and Russell, 1999: it leaves the optimal po
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
 from .battery import deliverable_kwh
+from .diesel import marginal_fuel_cost_rs_per_kwh
 from .dispatch import generator_rule_kw, outage_reserve_soc, reserve_power_kw
 from .forecast import Forecast
 from .hvac import hvac_power_kw
@@ -135,8 +137,9 @@ class TaskConfig:
     above a floor that rises (at ``outage_reserve_ramp_kw``) to what the outage is forecast to need
     (:func:`twin.dispatch.outage_reserve_soc`: forecast load and PV over the outage, the HVAC at the last
     slot's power, times ``outage_reserve_margin``); islanded, the set spares the battery only when it
-    cannot carry the rest of the announced outage. Off: neither (the agents shipped for scenarios without
-    outages). [-]"""
+    cannot carry the rest of the announced outage; Combo's priced eMPC prices an announced outage's kWh
+    at least at the generator's marginal fuel cost (:func:`islanded_priced`). Off: none of these (the
+    agents shipped for scenarios without outages). [-]"""
     outage_reserve_ramp_kw: float = 7.5
     """Charging power the reserve floor's rise ahead of an outage assumes. [kW]"""
     outage_reserve_margin: float = 1.0
@@ -320,6 +323,18 @@ def outage_outlook(fc: Forecast) -> np.ndarray:
     slot_h = fc.slot_s / 3600.0
     need = [float(np.maximum(base + h, 0.0).sum() * slot_h) for h in OUTAGE_HVAC_KW]
     return np.concatenate([[float(start)], need])
+
+
+def islanded_priced(fc: Forecast, params) -> Forecast:
+    """The forecast with each announced outage slot's buying price raised to at least the generator's
+    marginal fuel cost per kWh (what the integrated MPC prices an islanded kWh at), so that an eMPC with a
+    priced energy term saves its cooling for the hours the grid is up (the ``outage_reserve`` task)."""
+    out = ~np.asarray(fc.grid_available, bool)
+    if not out.any():
+        return fc
+    price = np.asarray(fc.price_rs_per_kwh, float)
+    price = np.where(out, np.maximum(price, marginal_fuel_cost_rs_per_kwh(params.diesel)), price)
+    return dataclasses.replace(fc, price_rs_per_kwh=price)
 
 
 def next_band(fc: Forecast) -> tuple[float, float]:
@@ -662,6 +677,8 @@ class ComboTask(Task):
             empc = self.empcs[b]
             empc.set_weights(1.0 - w, w)
             obs, fc = ctx.views(b)
+            if c.outage_reserve and c.empc_energy == "priced":
+                fc = islanded_priced(fc, self.params)
             if hasattr(empc, "airflows"):  # the eMPC's airflows only: the agent runs the battery
                 flow[b] = np.asarray(empc.airflows(obs, fc), float)
             else:
