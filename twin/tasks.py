@@ -325,6 +325,14 @@ def outage_outlook(fc: Forecast) -> np.ndarray:
     return np.concatenate([[float(start)], need])
 
 
+def outage_need_kwh(outlook: np.ndarray, hvac_kw) -> np.ndarray:
+    """The announced outage's forecast need at the bus [kWh] with the HVAC at ``hvac_kw`` [kW], from
+    :func:`outage_outlook` rows ``(..., 1 + len(OUTAGE_HVAC_KW))``: interpolated in its table."""
+    rows = np.atleast_2d(np.asarray(outlook, float))
+    h = np.broadcast_to(np.asarray(hvac_kw, float), rows.shape[:1])
+    return np.array([np.interp(x, OUTAGE_HVAC_KW, row[1:]) for x, row in zip(h, rows, strict=True)])
+
+
 def islanded_priced(fc: Forecast, params) -> Forecast:
     """The forecast with each announced outage slot's buying price raised to at least the generator's
     marginal fuel cost per kWh (what the integrated MPC prices an islanded kWh at), so that an eMPC with a
@@ -432,8 +440,7 @@ class Task:
         """(slots until the next announced outage (B,), its forecast energy need at the bus (B,) [kWh]) with
         the HVAC at the last slot's power, times ``outage_reserve_margin``."""
         tab = ctx.exo[:, -(1 + len(OUTAGE_HVAC_KW)):]
-        need = np.array([np.interp(h, OUTAGE_HVAC_KW, row[1:]) for h, row in zip(ctx.hvac_kw, tab, strict=True)])
-        return tab[:, 0], need * self.cfg.outage_reserve_margin
+        return tab[:, 0], outage_need_kwh(tab, ctx.hvac_kw) * self.cfg.outage_reserve_margin
 
     def observe(self, ctx: Context) -> np.ndarray:
         """(B, *obs_shape) float32 observations, normalised if ``cfg.normalize``."""
