@@ -137,3 +137,16 @@ def test_combos_priced_empc_sees_an_announced_outages_kwh_at_the_fuel_cost(outag
     assert fuel > 20.0 and prices[False][out].max() < fuel  # the grid's price is below the fuel's
     assert_allclose(prices[True][out], fuel, rtol=1e-12)
     assert_allclose(prices[True][~out], prices[False][~out], rtol=0, atol=0)
+
+
+def test_shipped_outage_agents_learned_with_the_reserve_and_the_others_without():
+    import json
+
+    from controllers.drl import CHECKPOINTS
+
+    configs = {p.parent.relative_to(CHECKPOINTS).as_posix(): json.loads(p.read_text())["task"]
+               for p in CHECKPOINTS.glob("*/*/config.json")}
+    outage = {k for k in configs if k.startswith("kolkata-outage/")}
+    assert outage == {f"kolkata-outage/{a}" for a in ("ddpg", "td3", "combo", "combo-priced")}
+    for k, task in configs.items():
+        assert task.get("outage_reserve", False) == (k in outage), k
