@@ -40,7 +40,8 @@ def cmd_twin(args) -> int:
                        timeout_s=args.timeout, absent_wait_s=args.absent_wait, horizon=args.horizon_slots,
                        forecast_error=args.forecast_error, sensor_noise=not args.no_sensor_noise,
                        building_index=args.building_index, wait_for=[r for r in args.wait_for.split(",") if r],
-                       start_timeout_s=args.start_timeout, summary=args.summary, trajectory=args.out)
+                       start_timeout_s=args.start_timeout, summary=args.summary, trajectory=args.out,
+                       publish_building=not args.no_building_model)
     ids = _buildings(args)
     out = run_twin(opts, site=args.site, building=args.building, buildings=ids, **zenoh_options(args))
     summaries = out if ids else {args.building: out}
@@ -259,6 +260,9 @@ def add_subcommands(sub, add_controller_args) -> None:
     s.add_argument("--summary", help="write the summary JSON here at the end ({building} in the path: one file "
                                      "per building of a fleet twin)")
     s.add_argument("--out", help="write the trajectory (.csv or .parquet) here at the end")
+    s.add_argument("--no-building-model", action="store_true",
+                   help="answer config queries without the building's parameters (the zones' network, chiller, "
+                        "fan), as a real building would: the estimator and controller then need --model")
     s.add_argument("--json", action="store_true")
     _buildings_arg(s)
     add_zenoh_args(s)

@@ -27,7 +27,7 @@ import numpy as np
 from twin.scenario import Scenario, load_scenario
 
 from .convert import ReadingFiller, forecast_from_msg, observation_from
-from .estimator_node import fetch_scenario
+from .estimator_node import told_scenario
 from .messages import CommandMsg, Estimate, ForecastMsg, Measurement, encode, jsonable
 from .session import NodeBase, SlotGuard
 
@@ -96,12 +96,7 @@ def _serve(node: NodeBase, ctrl, controller: str, seed: int, source: str, sc: Sc
         if source == "estimate":
             node.subscribe(keys.estimate)
         node.declare(keys.command, keys.diagnostics(node.role))
-        if sc is None:
-            sc, _ = fetch_scenario(node, config_timeout_s, cache)
-        node.n_zones = sc.n_zones
-        if model is not None:  # a plant that publishes no building model: plan/estimate with this file's
-            sc = sc.with_model(model)
-            log.info("%s uses the model %s", node.role, sc.model_source)
+        sc = told_scenario(node, sc, config_timeout_s, cache, model)
         ctrl.reset(sc, seed)
         horizon = int(getattr(ctrl, "horizon", None) or sc.params.slots_per_day)
         log.info("controller %s for %s/%s (source %s, horizon %d)", controller, node.site, node.building, source,

@@ -29,7 +29,7 @@ from .convert import estimator_input
 from .messages import ConfigMsg, Estimate, ForecastMsg, Measurement, MessageError, decode, encode, jsonable
 from .session import NodeBase, SlotGuard, compact_codec
 
-__all__ = ["make_estimator", "run_estimator", "fetch_scenario", "ScenarioCache"]
+__all__ = ["make_estimator", "run_estimator", "fetch_scenario", "told_scenario", "ScenarioCache", "NeedsModel"]
 
 log = logging.getLogger("cotwin.estimate")
 
@@ -42,9 +42,15 @@ def make_estimator(kind: str, scenario: Scenario, **options):
     return make(kind, scenario, **options)
 
 
-def fetch_scenario(node: NodeBase, timeout_s: float, cache: ScenarioCache | None = None) -> tuple[Scenario, ConfigMsg]:
+class NeedsModel(ValueError):
+    """The plant publishes no building model and this process was given no model file."""
+
+
+def fetch_scenario(node: NodeBase, timeout_s: float, cache: ScenarioCache | None = None,
+                   model: str | None = None) -> tuple[Scenario, ConfigMsg]:
     """Ask the building's ``config`` queryable for the scenario (retrying until ``timeout_s``); ``cache``
-    reuses the scenario an identical config answer built before."""
+    reuses the scenario an identical config answer built before; ``model`` completes a config that carries
+    no building model (:func:`bridge.twin_node.scenario_from_config`)."""
     from .twin_node import scenario_from_config
 
     deadline = time.monotonic() + timeout_s
@@ -58,11 +64,16 @@ def fetch_scenario(node: NodeBase, timeout_s: float, cache: ScenarioCache | None
                 continue
             try:
                 cfg = decode(reply.ok.payload.to_bytes(), kind="config", site=node.site, building=node.building)
-                sc = cache.get(cfg) if cache is not None else scenario_from_config(cfg)
+                if cfg.tables and "building" not in cfg.tables and model is None:
+                    raise NeedsModel(f"the config of {node.keys.config} carries no building model (a plant that "
+                                     "publishes none): pass --model with a model file (cotwin calibrate)")
+                sc = cache.get(cfg, model) if cache is not None else scenario_from_config(cfg, model)
                 # what the run is, from now on the bounds of what this process accepts
                 node.slots = len(cfg.dates) * (86_400 // cfg.slot_s)
                 node.horizon = cfg.horizon
                 return sc, cfg
+            except NeedsModel:
+                raise
             except ValueError as e:  # MessageError or a scenario that does not build
                 node.counters.reject("config_reply", str(e), node.role)
                 last_error = str(e)
@@ -95,6 +106,20 @@ def run_estimator(*, site: str, building: str = "b1", estimator: str = "kalman",
     return out if buildings else out[building]
 
 
+def told_scenario(node: NodeBase, sc: Scenario | None, timeout_s: float, cache: ScenarioCache | None = None,
+                  model: str | None = None) -> Scenario:
+    """The scenario an estimator or controller works with: ``sc`` (``--scenario``) or the twin's config
+    answer; given a ``model`` file, only what that file tells (:meth:`Scenario.as_told`: the process keeps
+    no copy of the plant's building, chiller and fan). Sets the node's zone count."""
+    if sc is None:
+        sc, _ = fetch_scenario(node, timeout_s, cache, model)
+    if model is not None:  # a plant that publishes no building model: plan/estimate with this file's
+        sc = sc.with_model(model).as_told()
+        log.info("%s uses the model %s", node.role, sc.model_source)
+    node.n_zones = sc.n_zones
+    return sc
+
+
 class ScenarioCache:
     """Scenarios rebuilt from config answers, by the tables they came from: a fleet's buildings that run the
     same scenario build it once."""
@@ -103,14 +128,14 @@ class ScenarioCache:
         self._lock = threading.Lock()
         self._by_tables: dict[str, Scenario] = {}
 
-    def get(self, cfg: ConfigMsg) -> Scenario:
+    def get(self, cfg: ConfigMsg, model: str | None = None) -> Scenario:
         from .twin_node import scenario_from_config
 
-        key = json.dumps([cfg.scenario, cfg.scenario_source, cfg.tables], sort_keys=True, default=str)
+        key = json.dumps([cfg.scenario, cfg.scenario_source, cfg.tables, model], sort_keys=True, default=str)
         with self._lock:
             sc = self._by_tables.get(key)
             if sc is None:
-                sc = self._by_tables[key] = scenario_from_config(cfg)
+                sc = self._by_tables[key] = scenario_from_config(cfg, model)
             return sc
 
 
@@ -122,12 +147,7 @@ def _serve(node: NodeBase, estimator: str, sc: Scenario | None, options: dict | 
         node.subscribe(keys.measurement)
         node.subscribe(keys.forecast)
         node.declare(keys.estimate, keys.diagnostics(node.role))
-        if sc is None:
-            sc, _ = fetch_scenario(node, config_timeout_s, cache)
-        node.n_zones = sc.n_zones
-        if model is not None:  # a plant that publishes no building model: plan/estimate with this file's
-            sc = sc.with_model(model)
-            log.info("%s uses the model %s", node.role, sc.model_source)
+        sc = told_scenario(node, sc, config_timeout_s, cache, model)
         est = make_estimator(estimator, sc, **(options or {}))
         node.announce()  # ready: the twin may start
         log.info("estimator %s for %s/%s: %d zones", estimator, node.site, node.building, sc.n_zones)

@@ -382,6 +382,20 @@ def logged_buildings(rec: Recorded) -> list[Logged]:
     return [out[p] for p in sorted(out)]
 
 
+def _recorded_site(cfg):
+    """The recorded config's scenario, for what inspect needs of the site (battery, grid, sensors): a plant
+    that published no building model gets the package's default building in its place, which none of
+    those parts depends on."""
+    from twin.scenario import HIDDEN_PLANT_TABLES, scenario_from_dict
+
+    from .twin_node import scenario_from_config
+
+    if cfg.tables and "building" not in cfg.tables:
+        tables = {k: v for k, v in cfg.tables.items() if k not in HIDDEN_PLANT_TABLES}
+        return scenario_from_dict(tables, name=cfg.scenario, source=cfg.scenario_source, building_files="package")
+    return scenario_from_config(cfg)
+
+
 def _zone_names(rec: Recorded, prefix: str, n: int) -> list[str]:
     cfg = rec.config(prefix)
     if cfg is not None and len(cfg.zone_names) == n:
@@ -393,10 +407,8 @@ def _meta(rec: Recorded, prefix: str, zones: list[str], slot_s: int) -> dict:
     cfg = rec.config(prefix)
     meta = {"slot_s": slot_s, "battery_capacity_kwh": math.nan, "source": str(rec.path)}
     if cfg is not None:
-        from .twin_node import scenario_from_config
-
         try:
-            p = scenario_from_config(cfg).params
+            p = _recorded_site(cfg).params
         except ValueError as e:
             log.warning("inspect: the recorded config of %s does not rebuild its scenario: %s", prefix, e)
         else:  # what the total cost needs (twin.kpi): the battery and the value of lost load
@@ -601,10 +613,8 @@ def _sensor_spec(rec: Recorded, prefix: str) -> dict:
     cfg = rec.config(prefix)
     if cfg is None:
         return {}
-    from .twin_node import scenario_from_config
-
     try:
-        s = scenario_from_config(cfg).sensors
+        s = _recorded_site(cfg).sensors
     except ValueError as e:
         log.warning("inspect: the recorded config of %s does not rebuild its scenario: %s", prefix, e)
         return {}

@@ -542,6 +542,8 @@ def run(opts: RunOptions) -> dict:
                     "--summary", str(log_dir / f"summary-{'{building}' if len(group) > 1 else name}.json")]
             if not opts.sensor_noise:
                 argv.append("--no-sensor-noise")
+            if opts.model is not None:  # the estimator and controller get the model file, never the plant's
+                argv.append("--no-building-model")
             if opts.forecast_error:
                 argv += ["--forecast-error", opts.forecast_error]
             zargs = mesh.argv(ls, cn, opts.site, None) + bargs

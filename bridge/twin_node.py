@@ -35,7 +35,7 @@ from controllers.rule import RuleBasedController
 from twin.forecast import Forecaster
 from twin.interface import Observation
 from twin.kpi import compute_kpis
-from twin.scenario import Scenario, load_scenario, self_contained_tables
+from twin.scenario import HIDDEN_PLANT_TABLES, Scenario, load_scenario, self_contained_tables
 from twin.sensors import SensorModel
 from twin.sim import Simulator, run_dates, step_many
 from twin.world import World
@@ -79,6 +79,9 @@ class TwinOptions:
     """Write the trajectory (.csv or .parquet) here at the end."""
     linger_s: float = 0.3
     """Keep the session open this long after the closing measurement (so that it is delivered). [s]"""
+    publish_building: bool = True
+    """Answer config queries with the building's parameters; False: stand in for a plant that publishes no
+    building model (the estimator and controller must be given a model file)."""
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:
@@ -91,22 +94,36 @@ class TwinOptions:
             raise ValueError(f"horizon must be >= 1 slot, got {self.horizon!r}")
 
 
-def config_message(sc: Scenario, header: dict, dates, horizon: int, clock: str) -> ConfigMsg:
+def config_message(sc: Scenario, header: dict, dates, horizon: int, clock: str,
+                   with_building: bool = True) -> ConfigMsg:
     """The answer to a config query: the scenario self-contained (the building's parameters in full, no file
-    for a receiver to open), the run's dates and the forecast horizon."""
+    for a receiver to open), the run's dates and the forecast horizon. ``with_building=False``: a plant
+    that publishes no building model (a real building, or the twin standing in for one) leaves out the
+    tables a calibration identifies (:data:`twin.scenario.HIDDEN_PLANT_TABLES`) and the ``[model]``, so
+    that an estimator or controller must be given a model file."""
+    tables = self_contained_tables(sc)
+    if not with_building:
+        tables = {k: v for k, v in tables.items() if k not in (*HIDDEN_PLANT_TABLES, "model")}
     return ConfigMsg(**header, scenario=sc.name, scenario_source=sc.source, zone_names=list(sc.zone_names),
-                     dates=[d.isoformat() for d in dates], horizon=int(horizon), tables=self_contained_tables(sc),
-                     clock=clock)
+                     dates=[d.isoformat() for d in dates], horizon=int(horizon), tables=tables, clock=clock)
 
 
-def scenario_from_config(cfg: ConfigMsg) -> Scenario:
+def scenario_from_config(cfg: ConfigMsg, model: str | None = None) -> Scenario:
     """Rebuild the twin's scenario from its config answer: from the tables alone, opening no file (a
-    ``building.file`` in them is refused)."""
-    from twin.scenario import scenario_from_dict
+    ``building.file`` in them is refused). A config that carries no building model needs ``model`` (a
+    model file): the result then holds the model's tables only (:meth:`Scenario.as_told`)."""
+    from twin.scenario import scenario_from_dict, tables_with_model
 
     if not cfg.tables:
         raise ValueError(f"the config of {cfg.building!r} carries no scenario tables; pass --scenario")
-    return scenario_from_dict(cfg.tables, name=cfg.scenario, source=cfg.scenario_source, building_files="none")
+    if "building" in cfg.tables:
+        return scenario_from_dict(cfg.tables, name=cfg.scenario, source=cfg.scenario_source, building_files="none")
+    if model is None:
+        raise ValueError(f"the config of {cfg.building!r} carries no building model (a plant that publishes "
+                         "none); pass --model with a model file (cotwin calibrate writes one)")
+    tables = tables_with_model(cfg.tables, model, name=cfg.scenario)
+    return scenario_from_dict(tables, name=cfg.scenario, source=cfg.scenario_source,
+                              building_files="none").as_told()
 
 
 class SharedForecaster:
@@ -243,7 +260,8 @@ class _Twin:
         keys = node.keys
         node.subscribe(keys.command)
         node.declare(keys.forecast, keys.truth, keys.measurement, keys.diagnostics(node.role))
-        cfg = encode(config_message(self.scenario, self.header(0), self.dates, self.horizon, opts.clock))
+        cfg = encode(config_message(self.scenario, self.header(0), self.dates, self.horizon, opts.clock,
+                                    with_building=opts.publish_building))
 
         def answer(query):
             try:

@@ -20,6 +20,9 @@ def test_live_run_with_the_calibrated_model(tmp_path):
     assert result["complete"], result
     recording = read_recording(rec)
     prefix = recording.buildings[0]
+    # the twin stood in for a plant that publishes no building model: the processes never got one
+    tables = recording.config(prefix).tables
+    assert not {"building", "hvac", "model"} & set(tables), sorted(tables)
     for role in ("estimator", "controller"):
         diags = recording.messages(f"{prefix}/diagnostics/{role}")
         assert diags, role

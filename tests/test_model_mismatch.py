@@ -84,6 +84,66 @@ def test_a_model_file_round_trips(summer, told, tmp_path):
     assert_allclose(controller_model(sc3).building.capacitance_kj_k, 2 * b.building.capacitance_kj_k)
 
 
+def test_a_process_told_a_model_keeps_no_copy_of_the_plant(summer, told):
+    t = told.as_told()
+    assert t.model_params is None and t.model_source == told.model_source
+    assert_allclose(t.params.building.capacitance_kj_k, 0.7 * summer.params.building.capacitance_kj_k)
+    assert_allclose(t.params.building.ua_exterior_kw_k, 1.3 * summer.params.building.ua_exterior_kw_k)
+    assert t.params.hvac.chiller_cop == pytest.approx(3.5)
+    # what the controllers are told is unchanged (the multipliers apply once, not twice)
+    assert_allclose(controller_model(t).building.capacitance_kj_k, controller_model(told).building.capacitance_kj_k)
+    assert summer.as_told() is summer
+
+
+def test_a_config_without_the_building_needs_a_model_file_and_holds_only_it(summer, told, tmp_path):
+    from bridge.messages import decode, encode, header_for
+    from bridge.twin_node import config_message, scenario_from_config
+
+    header = header_for("kolkata", "b1", summer.test_days[0], 0, 0, 1800, summer.test_days[0])
+    hidden = decode(encode(config_message(summer, header, summer.test_days[:1], 48, "lockstep",
+                                          with_building=False)), kind="config")
+    assert not {"building", "hvac", "model"} & set(hidden.tables)
+    assert {"battery", "pv", "grid", "price"} <= set(hidden.tables)
+    with pytest.raises(ValueError, match="--model"):
+        scenario_from_config(hidden)
+    path = tmp_path / "model.toml"
+    # a model file with multipliers on its own tables: they apply once
+    path.write_text(tomli_w.dumps({**model_tables(controller_model(told)), "capacitance_scale": 2.0}))
+    sc = scenario_from_config(hidden, str(path))
+    assert sc.model_params is None
+    assert_allclose(sc.params.building.capacitance_kj_k, 1.4 * summer.params.building.capacitance_kj_k)
+    assert_allclose(sc.params.building.ua_exterior_kw_k, 1.3 * summer.params.building.ua_exterior_kw_k)
+    assert sc.params.hvac.chiller_cop == pytest.approx(3.5)
+    assert sc.price == summer.price and sc.params.battery == summer.params.battery
+    # a config with the building rebuilds the plant as before
+    full = decode(encode(config_message(summer, header, summer.test_days[:1], 48, "lockstep")), kind="config")
+    assert_allclose(scenario_from_config(full).params.building.capacitance_kj_k,
+                    summer.params.building.capacitance_kj_k)
+
+
+def test_a_process_without_a_model_stops_at_once_on_a_config_without_the_building(summer):
+    """fetch_scenario does not retry until its timeout: the answer is valid, it only lacks the building."""
+    import time
+    from types import SimpleNamespace
+
+    from bridge.estimator_node import NeedsModel, fetch_scenario
+    from bridge.keys import Keys
+    from bridge.messages import encode, header_for
+    from bridge.twin_node import config_message
+
+    h = header_for("kolkata", "b1", summer.test_days[0], 0, 0, 1800, summer.test_days[0])
+    payload = encode(config_message(summer, h, summer.test_days[:1], 48, "lockstep", with_building=False))
+    reply = SimpleNamespace(ok=SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: payload)))
+    from bridge.session import StopFlag
+
+    node = SimpleNamespace(stop=StopFlag(), site="kolkata", building="b1", keys=Keys("kolkata", "b1"),
+                           session=SimpleNamespace(get=lambda *a, **k: [reply]))
+    t0 = time.monotonic()
+    with pytest.raises(NeedsModel, match="--model"):
+        fetch_scenario(node, 30.0)
+    assert time.monotonic() - t0 < 5.0
+
+
 @pytest.mark.parametrize("table, needle", [
     ({"capacitance_scale": -1.0}, "capacitance_scale"),
     ({"envelope_ua_scale": [1.0, 2.0]}, "envelope_ua_scale"),

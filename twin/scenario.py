@@ -56,6 +56,8 @@ __all__ = [
     "InitialState",
     "load_scenario",
     "load_model_table",
+    "tables_with_model",
+    "HIDDEN_PLANT_TABLES",
     "model_params",
     "list_scenarios",
     "scenario_from_dict",
@@ -296,6 +298,38 @@ class Scenario:
         if model is not None:
             raw["model"] = {"file": str(model)} if isinstance(model, (str, Path)) else _plain(model)
         return scenario_from_dict(raw, name=self.name, source=self.source)
+
+    def as_told(self) -> Scenario:
+        """A copy that holds only what the controllers are told: its plant tables (``building``, ``hvac``,
+        ``pv``, ``battery``) are the told model's in full and it has no ``[model]``, so that a process
+        given a model file keeps no copy of the plant's parameters (its ``model_source`` still names the
+        model). Unchanged when the controllers are told the plant's own parameters."""
+        if self.model_params is None:
+            return self
+        raw = {k: v for k, v in self.raw.items() if k != "model"}
+        raw.update(model_tables(self.model_params))
+        told = scenario_from_dict(raw, name=self.name, source=self.source)
+        return dataclasses.replace(told, model_source=self.model_source)
+
+
+#: the tables a plant that publishes no building model leaves out of its config: the parameters a
+#: calibration identifies (the thermal network, the chiller and the fan); PV, battery, generator and
+#: grid are nameplate data a site states
+HIDDEN_PLANT_TABLES = ("building", "hvac")
+
+
+def tables_with_model(tables: dict, model: str | Path, *, name: str = "custom") -> dict:
+    """Scenario tables that lack the building (a plant that publishes no building model) completed from a
+    model file: its component tables stand in for the plant's and its multipliers, if any, are the
+    ``[model]`` (so that they apply once); call :meth:`Scenario.as_told` on the result."""
+    data = load_model_table(model, scenario=name)
+    if "building" not in data:
+        raise ScenarioError(f"scenario {name!r}: model file {str(model)!r} has no [building] table, and the "
+                            "scenario carries none (a plant that publishes no building model needs one)")
+    out = {k: v for k, v in tables.items() if k != "model"}
+    out.update({k: data[k] for k in _MODEL_COMPONENTS if k in data})
+    out["model"] = {k: v for k, v in data.items() if k not in _MODEL_COMPONENTS}
+    return out
 
 
 # ------------------------------------------------------------------------------------------------
