@@ -121,6 +121,21 @@ def test_a_config_without_the_building_needs_a_model_file_and_holds_only_it(summ
                     summer.params.building.capacitance_kj_k)
 
 
+def test_an_estimator_or_controller_given_a_model_file_holds_no_plant_parameters(summer, told, tmp_path):
+    from types import SimpleNamespace
+
+    from bridge.estimator_node import told_scenario
+
+    path = tmp_path / "model.toml"
+    path.write_text(tomli_w.dumps(model_tables(controller_model(told))))
+    node = SimpleNamespace(role="controller", n_zones=None)
+    sc = told_scenario(node, summer, 1.0, None, str(path))  # a --scenario with the plant in it, and --model
+    assert node.n_zones == 7 and sc.model_params is None and sc.model_source == f"file:{path}"
+    assert_allclose(sc.params.building.capacitance_kj_k, 0.7 * summer.params.building.capacitance_kj_k)
+    assert sc.params.hvac.chiller_cop == pytest.approx(3.5)
+    assert told_scenario(node, summer, 1.0) is summer  # no model: the scenario as given
+
+
 def test_a_process_without_a_model_stops_at_once_on_a_config_without_the_building(summer):
     """fetch_scenario does not retry until its timeout: the answer is valid, it only lacks the building."""
     import time
