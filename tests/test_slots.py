@@ -53,6 +53,30 @@ def test_controllers_run_a_day_of_quarter_hours(summer, quarter, name):
         assert k15["tdis_kh"] <= k30["tdis_kh"] + 0.5
 
 
+def test_a_learners_forecast_features_are_in_hours(summer):
+    """The price outlook, the time features and the weather outlook read the forecast by hours: a forecast
+    at 15-minute slots that holds each 30-minute value for two slots gives the same look-ahead values (the
+    shares of cheaper slots may differ: they count slots)."""
+    import dataclasses
+
+    from twin.forecast import Forecaster
+    from twin.tasks import price_outlook, time_values, weather_values
+
+    d = summer.test_days[0]
+    fc30 = Forecaster(World(summer)).forecast(d, 14, 48)  # 07:00, before the occupied hours
+    fc15 = dataclasses.replace(fc30, slot=28, horizon=96, slot_s=900, **{
+        f.name: np.repeat(getattr(fc30, f.name), 2, axis=0) for f in dataclasses.fields(fc30)
+        if isinstance(getattr(fc30, f.name), np.ndarray)})
+    obs = Simulator(summer, [d]).observe()  # its fields are the same in both calls
+    w30, w15 = weather_values(obs, fc30), weather_values(obs, fc15)
+    assert_allclose(w15, w30, atol=1e-12)  # outdoor in 1, 3 and 6 h, PV over 2 h
+    assert not np.allclose(w30[1:4], w30[1], atol=0.05)  # (the outlook is not flat)
+    p30, p15 = price_outlook(fc30), price_outlook(fc15)
+    assert_allclose(p15[[0, 4, 5, 6, 7]], p30[[0, 4, 5, 6, 7]], atol=1e-12)  # now, 24-h mean, 12-h max/min, 3-h mean
+    assert_allclose(p15[8:], p30[8:], atol=1e-12)  # the next 24 h hour by hour
+    assert_allclose(time_values(obs, fc15), time_values(obs, fc30), atol=1e-12)  # hours to occupancy, outage
+
+
 def test_horizons_and_blocking_are_in_hours(quarter):
     mpc = make_controller("mpc")
     mpc.reset(quarter, 0)
