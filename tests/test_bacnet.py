@@ -1,0 +1,464 @@
+"""BACnet/IP on loopback: a real bacpypes3 server (the twin as a device) and client (the plant adapter).
+
+Every test binds its own loopback address and port (127.0.0.3x:4793x) so that xdist workers never share
+one; the client takes an ephemeral port on 127.0.0.1. Each test runs its own event loop and checks that
+nothing is left running when it ends.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import socket
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from bridge.devices.bacnet import BACnetServer, BACnetTransport
+from bridge.devices.base import DevicePoint, PointError
+
+
+def run(coro, limit_s: float = 20.0):
+    """Run one test body in a fresh loop; fail if it leaves tasks behind."""
+
+    async def body():
+        await asyncio.wait_for(coro, limit_s)
+        await asyncio.sleep(0.01)
+        left = [t for t in asyncio.all_tasks() if t is not asyncio.current_task() and not t.done()]
+        assert not left, f"tasks left running: {left}"
+
+    asyncio.run(body())
+
+
+def points(address: str, device: int = 100) -> list[DevicePoint]:
+    """A zone's worth of points on one device: measurements, then commands at priority 8."""
+    common = dict(address=address, device_instance=device)
+    return [
+        DevicePoint("zone1_temperature", object_type="analog-input", object_instance=1, **common),
+        DevicePoint("outdoor_temperature", object_type="analog-input", object_instance=2, **common),
+        DevicePoint("battery_soc", object_type="analog-value", object_instance=3, **common),
+        DevicePoint("generator_running", object_type="binary-input", object_instance=4, **common),
+        DevicePoint(
+            "zone1_airflow", writable=True, priority=8, object_type="analog-output", object_instance=5, **common
+        ),
+        DevicePoint(
+            "generator_enable", writable=True, priority=8, object_type="binary-output", object_instance=6, **common
+        ),
+        DevicePoint(
+            "battery_power", writable=True, priority=8, object_type="analog-value", object_instance=7, **common
+        ),
+    ]
+
+
+UNITS = {
+    "zone1_temperature": "degrees-celsius",
+    "outdoor_temperature": "degrees-fahrenheit",
+    "battery_soc": "percent",
+    "zone1_airflow": "kilograms-per-second",
+    "battery_power": "kilowatts",
+}
+INITIAL = {
+    "zone1_temperature": 21.3,
+    "outdoor_temperature": 95.5,
+    "battery_soc": 62.5,
+    "generator_running": 1.0,
+    "zone1_airflow": 0.25,
+    "battery_power": -3.0,
+}
+
+
+def by_name(pts: list[DevicePoint]) -> dict[str, DevicePoint]:
+    return {p.name: p for p in pts}
+
+
+def test_read_values_and_units():
+    pts = points("127.0.0.31:47931")
+
+    async def body():
+        server = BACnetServer(pts, units=UNITS, initial=INITIAL)
+        await server.start()
+        try:
+            async with BACnetTransport() as tr:
+                got = await tr.read(pts, 1.0)
+                assert list(got) == [p.name for p in pts]
+                expected = {**INITIAL, "generator_enable": 0.0}
+                for name, v in expected.items():
+                    # BACnet Real is a single: 21.3 comes back as 21.2999992
+                    np.testing.assert_allclose(got[name], v, rtol=1e-7, err_msg=name)
+                assert got["zone1_temperature"] != 21.3  # really through a 32-bit float
+                units = await tr.read_units(pts, 1.0)
+                assert {k: units[k] for k in UNITS} == UNITS
+                assert units["generator_running"].reason == "unknown"  # binary objects carry no units
+                # a measurement the twin updates; a command point's relinquish default
+                server.set_value("zone1_temperature", 18.75)
+                server.set_value("generator_running", 0.0)
+                server.set_value("zone1_airflow", 0.5)
+                got = await tr.read(pts, 1.0)
+                assert got["zone1_temperature"] == 18.75
+                assert got["generator_running"] == 0.0
+                assert got["zone1_airflow"] == 0.5
+                assert server.commanded("zone1_airflow") is None  # nobody commands it: not the default
+                assert tr.counters["rpm"] >= 3 and tr.counters["rp"] == 0
+                assert tr.last_update_s("zone1_temperature") < 1.0
+                assert tr.last_update_s("never_read") is None
+        finally:
+            await server.stop()
+
+    run(body())
+
+
+def test_read_property_fallback_when_the_device_refuses_rpm():
+    pts = points("127.0.0.32:47932")
+
+    async def body():
+        server = BACnetServer(pts, units=UNITS, initial=INITIAL, rpm=False)
+        await server.start()
+        try:
+            async with BACnetTransport() as tr:
+                for _ in range(2):
+                    got = await tr.read(pts, 1.0)
+                    np.testing.assert_allclose(got["battery_soc"], 62.5)
+                    np.testing.assert_allclose(got["outdoor_temperature"], 95.5)
+                assert tr.counters["rpm_fallbacks"] == 1  # tried once, then ReadProperty only
+                assert tr.counters["rpm"] == 1
+                assert tr.counters["rp"] == 2 * len(pts)
+        finally:
+            await server.stop()
+
+    run(body())
+
+
+def test_priority_array_write_and_relinquish():
+    pts = by_name(points("127.0.0.33:47933"))
+    flow_hi = pts["zone1_airflow"]  # priority 8
+    flow_lo = replace(flow_hi, name="zone1_airflow_p12", priority=12)
+
+    async def body():
+        server = BACnetServer(list(pts.values()), units=UNITS, initial=INITIAL)
+        await server.start()
+        try:
+            async with BACnetTransport() as tr:
+                await tr.write(flow_lo, 0.125, 1.0)
+                assert server.commanded("zone1_airflow") == 0.125
+                await tr.write(flow_hi, 0.75, 1.0)
+                await tr.write(flow_lo, 0.375, 1.0)  # a lower priority cannot override priority 8
+                slots = server.priority_array("zone1_airflow")
+                assert slots[7] == 0.75 and slots[11] == 0.375
+                assert [i for i, v in enumerate(slots) if v is not None] == [7, 11]
+                assert server.commanded("zone1_airflow") == 0.75
+                assert (await tr.read([flow_hi], 1.0))["zone1_airflow"] == 0.75
+                await tr.relinquish(flow_hi, 1.0)  # the lower priority shows through
+                assert server.commanded("zone1_airflow") == 0.375
+                assert (await tr.read([flow_hi], 1.0))["zone1_airflow"] == 0.375
+                await tr.relinquish(flow_lo, 1.0)  # all relinquished: None, present-value = default
+                assert server.commanded("zone1_airflow") is None
+                assert (await tr.read([flow_hi], 1.0))["zone1_airflow"] == 0.25
+                # binary output and commandable analog value
+                await tr.write(pts["generator_enable"], 1.0, 1.0)
+                await tr.write(pts["battery_power"], 4.5, 1.0)
+                assert server.commanded("generator_enable") == 1.0
+                assert server.commanded("battery_power") == 4.5
+                await tr.relinquish(pts["generator_enable"], 1.0)
+                assert server.commanded("generator_enable") is None
+                got = await tr.read([pts["generator_enable"], pts["battery_power"]], 1.0)
+                assert got == {"generator_enable": 0.0, "battery_power": 4.5}
+                with pytest.raises(ValueError, match="zone1_temperature"):
+                    server.commanded("zone1_temperature")
+                with pytest.raises(ValueError, match="finite"):
+                    await tr.write(flow_hi, float("nan"), 1.0)
+        finally:
+            await server.stop()
+
+    run(body())
+
+
+def test_write_to_a_measurement_is_refused():
+    pts = by_name(points("127.0.0.34:47934"))
+
+    async def body():
+        server = BACnetServer(list(pts.values()), units=UNITS, initial=INITIAL)
+        await server.start()
+        try:
+            async with BACnetTransport() as tr:
+                for name in ("zone1_temperature", "battery_soc", "generator_running"):
+                    p = replace(pts[name], writable=True, priority=8)
+                    with pytest.raises(PointError, match=name) as err:
+                        await tr.write(p, 30.0, 1.0)
+                    assert err.value.reason == "refused" and "write-access-denied" in err.value.detail
+                np.testing.assert_allclose(server.value("zone1_temperature"), 21.3, rtol=1e-7)
+                assert server.value("battery_soc") == 62.5
+                # a command point's configuration is not writable either
+                cov_inc = replace(pts["zone1_airflow"], property="cov-increment", priority=None)
+                with pytest.raises(PointError) as err:
+                    await tr.write(cov_inc, 5.0, 1.0)
+                assert err.value.reason == "refused"
+        finally:
+            await server.stop()
+
+    run(body())
+
+
+def test_unknown_object_and_property():
+    pts = by_name(points("127.0.0.35:47935"))
+    ghost = replace(pts["zone1_temperature"], name="ghost", object_instance=99)
+    ghost_out = replace(pts["zone1_airflow"], name="ghost_out", object_instance=98)
+    no_prop = replace(pts["generator_running"], name="bi_units", property="units")
+
+    async def body():
+        server = BACnetServer(list(pts.values()), units=UNITS, initial=INITIAL)
+        await server.start()
+        try:
+            async with BACnetTransport() as tr:
+                got = await tr.read([ghost, pts["zone1_temperature"], no_prop], 1.0)
+                assert isinstance(got["ghost"], PointError) and got["ghost"].reason == "unknown"
+                assert "unknown-object" in got["ghost"].detail
+                assert got["bi_units"].reason == "unknown" and "unknown-property" in got["bi_units"].detail
+                np.testing.assert_allclose(got["zone1_temperature"], 21.3, rtol=1e-7)
+                only = await tr.read([ghost], 1.0)  # every object of the request unknown: an Error PDU
+                assert only["ghost"].reason == "unknown"
+                with pytest.raises(PointError) as err:
+                    await tr.write(ghost_out, 1.0, 1.0)
+                assert err.value.reason == "unknown" and err.value.point == "ghost_out"
+        finally:
+            await server.stop()
+
+    run(body())
+
+
+def test_timeout_against_an_address_without_device_does_not_hold_up_the_others():
+    live = points("127.0.0.36:47936")
+    dead = [replace(p, name=p.name + "_dead", address="127.0.0.37:47937") for p in live]
+
+    async def body():
+        server = BACnetServer(live, units=UNITS, initial=INITIAL)
+        await server.start()
+        try:
+            async with BACnetTransport() as tr:
+                t0 = time.perf_counter()
+                got = await tr.read(live + dead, 0.3)
+                elapsed = time.perf_counter() - t0
+                assert 0.28 <= elapsed < 0.6, elapsed  # devices in parallel: one timeout, not two
+                for p in dead:
+                    assert got[p.name].reason == "timeout", got[p.name]
+                np.testing.assert_allclose(got["battery_soc"], 62.5)
+                with pytest.raises(PointError) as err:
+                    await tr.write(dead[4], 0.5, 0.2)
+                assert err.value.reason == "timeout"
+                assert tr.counters["timeouts"] == 2
+                assert not tr._app.asap.clientTransactions  # the abandoned transactions were dropped
+        finally:
+            await server.stop()
+
+    run(body())
+
+
+def test_device_restart_reads_time_out_then_recover():
+    pts = points("127.0.0.38:47938")
+
+    async def body():
+        server = BACnetServer(pts, units=UNITS, initial=INITIAL)
+        await server.start()
+        async with BACnetTransport() as tr:
+            np.testing.assert_allclose((await tr.read(pts, 1.0))["battery_soc"], 62.5)
+            await server.stop()
+            down = await tr.read(pts, 0.2)
+            assert all(isinstance(v, PointError) and v.reason == "timeout" for v in down.values()), down
+            again = BACnetServer(pts, units=UNITS, initial={**INITIAL, "battery_soc": 40.0})
+            await again.start()
+            try:
+                up = await tr.read(pts, 1.0)  # same transport, no reopening
+                assert up["battery_soc"] == 40.0
+                await tr.write(by_name(pts)["zone1_airflow"], 0.5, 1.0)
+                assert again.commanded("zone1_airflow") == 0.5
+            finally:
+                await again.stop()
+
+    run(body())
+
+
+@pytest.mark.parametrize("confirmed", [False, True], ids=["unconfirmed", "confirmed"])
+def test_cov_update_served_without_polling(confirmed):
+    address = "127.0.0.39:47939" if confirmed else "127.0.0.40:47940"
+    pts = by_name(points(address))
+    temp = replace(pts["zone1_temperature"], cov=True)
+
+    async def body():
+        server = BACnetServer(list(pts.values()), units=UNITS, initial=INITIAL)
+        await server.start()
+        try:
+            async with BACnetTransport(cov_lifetime_s=30.0, cov_confirmed=confirmed) as tr:
+                first = await tr.read([temp], 1.0)  # polled, and the subscription goes out
+                np.testing.assert_allclose(first["zone1_temperature"], 21.3, rtol=1e-7)
+                await wait_for(lambda: tr.subscribed("zone1_temperature"))
+                polls = tr.counters["rpm"]
+                server.set_value("zone1_temperature", 23.5)
+                await wait_for(lambda: tr._devices[address].subs["zone1_temperature"].value == 23.5)
+                got = await tr.read([temp], 1.0)
+                assert got["zone1_temperature"] == 23.5
+                assert tr.counters["rpm"] == polls  # from the notification, no request
+                assert tr.counters["cov_notifications"] >= 2  # the initial one and the change
+                assert tr.last_update_s("zone1_temperature") < 0.5
+        finally:
+            await server.stop()
+
+    run(body())
+
+
+def test_cov_staleness_visible_and_resubscribed_after_restart():
+    address = "127.0.0.41:47941"
+    pts = by_name(points(address))
+    temp = replace(pts["zone1_temperature"], cov=True)
+
+    async def body():
+        server = BACnetServer(list(pts.values()), units=UNITS, initial=INITIAL)
+        await server.start()
+        # lifetime 2 s: renewed every 1 s, polled again when older than 2 s; a silence is 0.5 s
+        async with BACnetTransport(cov_lifetime_s=2.0, apdu_timeout_s=0.5) as tr:
+            await tr.read([temp], 1.0)
+            await wait_for(lambda: tr.subscribed("zone1_temperature"))
+            await asyncio.sleep(0.4)  # the value does not change: no notification, the age grows
+            age = tr.last_update_s("zone1_temperature")
+            assert 0.35 <= age < 1.5, age
+            server.set_value("zone1_temperature", 24.0)
+            await wait_for(lambda: tr.last_update_s("zone1_temperature") < 0.2)
+            # the device restarts: its subscriptions are gone; the renewal re-subscribes
+            await server.stop()
+            restarted = BACnetServer(list(pts.values()), units=UNITS, initial={**INITIAL, "zone1_temperature": 19.0})
+            await restarted.start()
+            try:
+                restarted.set_value("zone1_temperature", 19.5)  # nobody subscribed yet
+                t0 = time.monotonic()
+                await wait_for(lambda: tr._devices[address].subs["zone1_temperature"].value == 19.5, 4.0)
+                assert time.monotonic() - t0 < tr.cov_renew_s + 1.0
+                assert (await tr.read([temp], 1.0))["zone1_temperature"] == 19.5
+                restarted.set_value("zone1_temperature", 20.25)
+                await wait_for(lambda: tr._devices[address].subs["zone1_temperature"].value == 20.25)
+            finally:
+                await restarted.stop()
+            # the device is gone for good: the renewal fails, the point is polled and times out
+            await wait_for(lambda: not tr.subscribed("zone1_temperature"), 4.0)
+            down = await tr.read([temp], 0.2)
+            assert down["zone1_temperature"].reason == "timeout"
+            assert tr.counters["subscribe_failed"] >= 1
+
+    run(body())
+
+
+async def wait_for(predicate, limit_s: float = 2.0) -> None:
+    t_end = time.monotonic() + limit_s
+    while not predicate():
+        if time.monotonic() > t_end:
+            raise AssertionError(f"condition not met within {limit_s} s")
+        await asyncio.sleep(0.01)
+
+
+def test_several_devices_in_one_process():
+    a = points("127.0.0.42:47942", device=201)
+    b = [replace(p, name="b_" + p.name, device_instance=202, address="127.0.0.43:47942") for p in a]
+    c = [replace(p, name="c_" + p.name, device_instance=203, address="127.0.0.42:47943") for p in a]
+
+    async def body():
+        units = {**UNITS, **{"b_" + k: v for k, v in UNITS.items()}, **{"c_" + k: v for k, v in UNITS.items()}}
+        initial = {"zone1_temperature": 20.0, "b_zone1_temperature": 21.0, "c_zone1_temperature": 22.0}
+        server = BACnetServer(a + b + c, units=units, initial=initial)
+        await server.start()
+        try:
+            assert sorted(server.addresses) == ["127.0.0.42:47942", "127.0.0.42:47943", "127.0.0.43:47942"]
+            async with BACnetTransport() as tr:
+                got = await tr.read(a + b + c, 1.0)
+                assert [got[n] for n in ("zone1_temperature", "b_zone1_temperature", "c_zone1_temperature")] == [
+                    20.0,
+                    21.0,
+                    22.0,
+                ]
+                await tr.write(by_name(b)["b_zone1_airflow"], 0.625, 1.0)
+                assert server.commanded("b_zone1_airflow") == 0.625
+                assert server.commanded("zone1_airflow") is None
+        finally:
+            await server.stop()
+
+    run(body())
+
+
+def test_bad_configuration_names_the_point_and_the_address(caplog):
+    pts = points("127.0.0.44:47944")
+    with pytest.raises(ValueError, match="'zone1_temperature'.*writable"):
+        BACnetServer([replace(pts[0], writable=True)])
+    with pytest.raises(ValueError, match="'zone1_temperature'.*address"):
+        BACnetServer([replace(pts[0], address=None)])
+    with pytest.raises(ValueError, match="'zone1_temperature'.*'nowhere:x'"):
+        BACnetServer([replace(pts[0], address="nowhere:x")])
+    with pytest.raises(ValueError, match="'zone1_airflow'.*priority must be in 1..16, got 17"):
+        BACnetServer([replace(pts[4], priority=17)])
+    with pytest.raises(ValueError, match="'zone1_temperature'.*object_type.*'multi-state-input'"):
+        BACnetServer([replace(pts[0], object_type="multi-state-input")])
+    with pytest.raises(ValueError, match="'outdoor_temperature'.*same object as point 'zone1_temperature'"):
+        BACnetServer([pts[0], replace(pts[1], object_instance=1)])
+    with pytest.raises(ValueError, match="'zone1_temperature'.*units 'furlongs'"):
+        BACnetServer(pts, units={"zone1_temperature": "furlongs"})
+    with pytest.raises(KeyError, match="nonexistent"):
+        BACnetServer(pts, initial={"nonexistent": 1.0})
+
+    async def body():
+        server = BACnetServer(pts)
+        await server.start()
+        try:
+            with pytest.raises(OSError, match="127.0.0.44:47944"):  # the address is taken
+                await BACnetServer(points("127.0.0.44:47944", device=7)).start()
+            with pytest.raises(KeyError, match="nonexistent"):
+                server.set_value("nonexistent", 1.0)
+            async with BACnetTransport() as tr:
+                with pytest.raises(ValueError, match="'zone1_temperature'.*object_instance"):
+                    await tr.read([replace(pts[0], object_instance=None)], 1.0)
+        finally:
+            await server.stop()
+        # not a local address: OSError naming it
+        with pytest.raises(OSError, match="192.0.2.1:47944"):
+            await BACnetServer(points("192.0.2.1:47944")).start()
+
+    run(body())
+
+
+def test_stop_releases_the_sockets():
+    address = ("127.0.0.45", 47945)
+    pts = points(f"{address[0]}:{address[1]}")
+
+    async def body():
+        server = BACnetServer(pts)
+        await server.start()
+        tr = BACnetTransport("127.0.0.45:0")
+        await tr.open()
+        local = tr.local_address
+        await tr.close()
+        await server.stop()
+        await tr.close()  # idempotent
+        await server.stop()
+        for host, port in (address, (local.split(":")[0], int(local.split(":")[1]))):
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                s.bind((host, port))  # would raise EADDRINUSE if a socket were left open
+
+    run(body())
+
+
+def test_notification_noise_does_not_leak(caplog):
+    """A confirmed COV client that goes away must not leave errors in the server's loop."""
+    pts = by_name(points("127.0.0.46:47946"))
+    temp = replace(pts["zone1_temperature"], cov=True)
+
+    async def body():
+        server = BACnetServer(list(pts.values()), initial=INITIAL)
+        await server.start()
+        try:
+            async with BACnetTransport(cov_confirmed=True) as tr:
+                await tr.read([temp], 1.0)
+                await wait_for(lambda: tr.subscribed("zone1_temperature"))
+            server.set_value("zone1_temperature", 30.0)  # the client unsubscribed on close
+            await asyncio.sleep(0.05)
+        finally:
+            await server.stop()
+
+    with caplog.at_level(logging.ERROR):
+        run(body())
+    assert not [r for r in caplog.records if r.levelno >= logging.ERROR], caplog.text
