@@ -227,9 +227,10 @@ def test_unknown_object_and_property():
     run(body())
 
 
-def test_timeout_against_an_address_without_device_does_not_hold_up_the_others():
+def test_timeout_against_addresses_without_device_does_not_hold_up_the_others():
     live = points("127.0.0.36:47936")
     dead = [replace(p, name=p.name + "_dead", address="127.0.0.37:47937") for p in live]
+    dead2 = [replace(p, name=p.name + "_dead2", address="127.0.0.37:47938") for p in live]
 
     async def body():
         server = BACnetServer(live, units=UNITS, initial=INITIAL)
@@ -237,16 +238,16 @@ def test_timeout_against_an_address_without_device_does_not_hold_up_the_others()
         try:
             async with BACnetTransport() as tr:
                 t0 = time.perf_counter()
-                got = await tr.read(live + dead, 0.3)
+                got = await tr.read(dead + live + dead2, 0.3)
                 elapsed = time.perf_counter() - t0
-                assert 0.28 <= elapsed < 0.6, elapsed  # devices in parallel: one timeout, not two
-                for p in dead:
+                assert 0.28 <= elapsed < 0.5, elapsed  # devices in parallel: one timeout, not two
+                for p in dead + dead2:
                     assert got[p.name].reason == "timeout", got[p.name]
                 np.testing.assert_allclose(got["battery_soc"], 62.5)
                 with pytest.raises(PointError) as err:
                     await tr.write(dead[4], 0.5, 0.2)
                 assert err.value.reason == "timeout"
-                assert tr.counters["timeouts"] == 2
+                assert tr.counters["timeouts"] == 3
                 assert not tr._app.asap.clientTransactions  # the abandoned transactions were dropped
         finally:
             await server.stop()
@@ -300,6 +301,7 @@ def test_cov_update_served_without_polling(confirmed):
                 assert tr.counters["rpm"] == polls  # from the notification, no request
                 assert tr.counters["cov_notifications"] >= 2  # the initial one and the change
                 assert tr.last_update_s("zone1_temperature") < 0.5
+                assert server.subscriptions("zone1_temperature") == [(tr.local_address, confirmed, 30)]
         finally:
             await server.stop()
 
@@ -342,6 +344,71 @@ def test_cov_staleness_visible_and_resubscribed_after_restart():
             down = await tr.read([temp], 0.2)
             assert down["zone1_temperature"].reason == "timeout"
             assert tr.counters["subscribe_failed"] >= 1
+
+    run(body())
+
+
+def test_cov_point_of_a_silent_device_is_polled_and_resubscribed():
+    """A poll of the device timed out: its COV points are polled (and time out) until it answers again,
+    then re-subscribed; a renewal alone (every 15 s here) would have left them served from the cache."""
+    address = "127.0.0.47:47947"
+    pts = by_name(points(address))
+    temp = replace(pts["zone1_temperature"], cov=True)
+    soc = pts["battery_soc"]
+
+    async def body():
+        server = BACnetServer(list(pts.values()), initial=INITIAL)
+        await server.start()
+        async with BACnetTransport(cov_lifetime_s=30.0) as tr:
+            await tr.read([temp, soc], 1.0)
+            await wait_for(lambda: tr.subscribed("zone1_temperature"))
+            await server.stop()
+            first = await tr.read([temp, soc], 0.2)
+            assert first["battery_soc"].reason == "timeout"
+            np.testing.assert_allclose(first["zone1_temperature"], 21.3, rtol=1e-7)  # from the cache
+            assert not tr.subscribed("zone1_temperature")  # the device may have lost it
+            second = await tr.read([temp, soc], 0.2)
+            assert second["zone1_temperature"].reason == "timeout"
+            again = BACnetServer(list(pts.values()), initial={**INITIAL, "zone1_temperature": 17.5})
+            await again.start()
+            try:
+                up = await tr.read([temp, soc], 1.0)
+                assert up == {"zone1_temperature": 17.5, "battery_soc": 62.5}
+                await wait_for(lambda: tr.subscribed("zone1_temperature") and again.subscriptions("zone1_temperature"))
+                again.set_value("zone1_temperature", 18.0)
+                await wait_for(lambda: tr._devices[address].subs["zone1_temperature"].value == 18.0)
+            finally:
+                await again.stop()
+
+    run(body())
+
+
+def test_cov_point_without_notifications_for_cov_stale_s_is_polled():
+    """A device that acknowledges subscriptions but whose notifications stop arriving: past cov_stale_s
+    the point is read again (a request) and re-subscribed."""
+    pts = by_name(points("127.0.0.48:47948"))
+    temp = replace(pts["zone1_temperature"], cov=True)
+
+    async def body():
+        server = BACnetServer(list(pts.values()), initial=INITIAL)
+        await server.start()
+        try:
+            async with BACnetTransport(cov_lifetime_s=30.0, cov_stale_s=0.3) as tr:
+                await tr.read([temp], 1.0)
+                await wait_for(lambda: tr.subscribed("zone1_temperature"))
+                polls = tr.counters["rpm"]
+                await tr.read([temp], 1.0)
+                assert tr.counters["rpm"] == polls  # fresh: from the notification
+                server._apps[server.addresses[0]].cov_notification = lambda cov, apdu: None  # notifications lost
+                server.set_value("zone1_temperature", 26.0)
+                await asyncio.sleep(0.35)
+                assert tr.last_update_s("zone1_temperature") > 0.3
+                got = await tr.read([temp], 1.0)
+                assert got["zone1_temperature"] == 26.0  # polled
+                assert tr.counters["rpm"] == polls + 1
+                assert tr.last_update_s("zone1_temperature") < 0.1
+        finally:
+            await server.stop()
 
     run(body())
 

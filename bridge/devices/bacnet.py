@@ -491,6 +491,14 @@ class BACnetServer(DeviceServer):
                 return v
         return None
 
+    def subscriptions(self, name: str) -> list[tuple[str, bool, int]]:
+        """The COV subscriptions to a point: ``(client host:port, confirmed, lifetime [s])`` each."""
+        s = self._get(name)
+        detection = self._apps[s.app_key]._cov_detections.get(s.obj.objectIdentifier)
+        if detection is None:
+            return []
+        return [(str(c.client_addr), bool(c.confirmed), int(c.lifetime)) for c in detection.cov_subscriptions]
+
     async def stop(self) -> None:
         """Stop serving: cancel subscriptions and timers, release the sockets. Idempotent."""
         apps, self._apps = self._apps, {}
