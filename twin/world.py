@@ -80,6 +80,7 @@ class World:
         self.params = scenario.params
         self._cache: dict[dt.date, DayExogenous] = {}
         self._slot_tab: dict = {"ids": {}}
+        self._means: dict[dt.date, dict[str, np.ndarray]] = {}
         self._outages: dict[dt.date, list[tuple[float, float]]] = {}
         for o in scenario.outages:
             self._outages.setdefault(o.date, []).append((o.start_h, o.end_h))
@@ -204,6 +205,36 @@ class World:
         tab = self._slot_tab
         return SlotInputs(**{key: tab[key][ids, k] for key in _SLOT_FIELDS})
 
+    def _slot_means(self, date: dt.date) -> dict[str, np.ndarray]:
+        """A day's series as slot means (sub-step series averaged over each slot, per-slot series as they
+        are), computed once per date: what :meth:`horizon` slices."""
+        got = self._means.get(date)
+        if got is not None:
+            return got
+        spd, s = self.slots_per_day, self.substeps
+        day = self.day(date)
+
+        def slot_mean(x):
+            return x.reshape((spd, s) + x.shape[1:]).mean(axis=1)
+
+        got = self._means[date] = {
+            "outdoor_c": slot_mean(day.outdoor_c), "ghi_w_m2": slot_mean(day.ghi_w_m2),
+            "facade_irradiance_w_m2": slot_mean(day.facade_irradiance_w_m2),
+            "occupancy": slot_mean(day.occupancy),
+            "outdoor_humidity_kg_kg": slot_mean(day.outdoor_humidity_kg_kg),
+            "ventilation_kg_s": slot_mean(day.ventilation_kg_s),
+            "latent_gains_kw": slot_mean(day.latent_gains_kw),
+            "latent_gains_nominal_kw": slot_mean(day.latent_gains_nominal_kw),
+            "pv_kw": slot_mean(day.pv_available_kw), "solar_gains_kw": slot_mean(day.solar_gains_kw),
+            "internal_gains_kw": slot_mean(day.internal_gains_kw),
+            "internal_gains_nominal_kw": slot_mean(day.internal_gains_nominal_kw),
+            "non_hvac_kw": slot_mean(day.non_hvac_kw), "non_hvac_nominal_kw": slot_mean(day.non_hvac_nominal_kw),
+            "price_rs_per_kwh": day.price_rs_per_kwh, "sell_price_rs_per_kwh": day.sell_price_rs_per_kwh,
+            "grid_available": day.grid_available, "occupied": day.occupied,
+            "comfort_lower_c": day.comfort_lower_c, "comfort_upper_c": day.comfort_upper_c,
+        }
+        return got
+
     def horizon(self, date: dt.date, slot: int, horizon: int) -> dict[str, np.ndarray]:
         """The true slot-mean series over ``horizon`` slots from (``date``, ``slot``), across midnight.
 
@@ -213,36 +244,13 @@ class World:
         internal_gains_nominal_kw, non_hvac_kw, non_hvac_nominal_kw, price_rs_per_kwh,
         sell_price_rs_per_kwh, grid_available, occupied, comfort_lower_c, comfort_upper_c.
         """
-        spd, s = self.slots_per_day, self.substeps
         parts: dict[str, list] = {}
         k, d, left = slot, date, horizon
         while left > 0:
-            day = self.day(d)
-            take = min(left, spd - k)
-            a, b = k * s, (k + take) * s
-
-            def sub_mean(x, a=a, b=b, take=take):
-                return x[a:b].reshape((take, s) + x.shape[1:]).mean(axis=1)
-
-            for key, val in (
-                ("outdoor_c", sub_mean(day.outdoor_c)), ("ghi_w_m2", sub_mean(day.ghi_w_m2)),
-                ("facade_irradiance_w_m2", sub_mean(day.facade_irradiance_w_m2)),
-                ("occupancy", sub_mean(day.occupancy)),
-                ("outdoor_humidity_kg_kg", sub_mean(day.outdoor_humidity_kg_kg)),
-                ("ventilation_kg_s", sub_mean(day.ventilation_kg_s)),
-                ("latent_gains_kw", sub_mean(day.latent_gains_kw)),
-                ("latent_gains_nominal_kw", sub_mean(day.latent_gains_nominal_kw)),
-                ("pv_kw", sub_mean(day.pv_available_kw)), ("solar_gains_kw", sub_mean(day.solar_gains_kw)),
-                ("internal_gains_kw", sub_mean(day.internal_gains_kw)),
-                ("internal_gains_nominal_kw", sub_mean(day.internal_gains_nominal_kw)),
-                ("non_hvac_kw", sub_mean(day.non_hvac_kw)), ("non_hvac_nominal_kw", sub_mean(day.non_hvac_nominal_kw)),
-                ("price_rs_per_kwh", day.price_rs_per_kwh[k:k + take]),
-                ("sell_price_rs_per_kwh", day.sell_price_rs_per_kwh[k:k + take]),
-                ("grid_available", day.grid_available[k:k + take]), ("occupied", day.occupied[k:k + take]),
-                ("comfort_lower_c", day.comfort_lower_c[k:k + take]),
-                ("comfort_upper_c", day.comfort_upper_c[k:k + take]),
-            ):
-                parts.setdefault(key, []).append(val)
+            means = self._slot_means(d)
+            take = min(left, self.slots_per_day - k)
+            for key, val in means.items():
+                parts.setdefault(key, []).append(val[k:k + take])
             left -= take
             k, d = 0, d + dt.timedelta(days=1)
         return {key: np.concatenate(v) for key, v in parts.items()}
