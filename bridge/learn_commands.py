@@ -25,7 +25,7 @@ def _summary_public(s: dict) -> dict:
 def cmd_train(args) -> int:
     over = {"num_envs": args.num_envs, "task_layout": args.layout, "task_features": args.features,
             "task_reward": args.reward, "task_comfort_weight_rs_per_kh": args.comfort_weight,
-            "validation": False if args.no_validation else None}
+            "validation": False if args.no_validation else None, "buildings": args.buildings}
     from controllers.runs import run_train  # torch: imported by the training command only, not by every process
 
     s = run_train(args.agent, args.scenario, args.episodes, args.seed, args.out, args.preset, args.algo,
@@ -34,9 +34,11 @@ def cmd_train(args) -> int:
     if args.ship:
         if not args.out:
             raise ValueError("--ship needs --out (the run folder to ship from)")
+        from controllers.drl import CHECKPOINTS
         from controllers.runs import ship_checkpoint
 
-        pub["shipped"] = str(ship_checkpoint(args.out, args.agent, args.scenario, pub))
+        dest = CHECKPOINTS / "family" / args.agent if args.buildings else None  # the family-trained ones apart
+        pub["shipped"] = str(ship_checkpoint(args.out, args.agent, args.scenario, pub, dest=dest))
     if args.json:
         print(json.dumps(pub, default=str))
         return 0
@@ -166,6 +168,10 @@ def add_subcommands(sub, add_controller_args) -> None:
     s.add_argument("--no-validation", action="store_true",
                    help="keep the last actor instead of the best on the scenario's validation days")
     s.add_argument("--test-days", type=int, help="test days to report at the end (default all, 0 none)")
+    s.add_argument("--buildings", choices=["train"],
+                   help="domain randomisation: each episode on a building of the family's training members, the "
+                        "actor selected on its validation members (twin/family.py); --ship then writes "
+                        "controllers/checkpoints/family/<agent>/")
     s.add_argument("--ship", action="store_true",
                    help="copy the selected checkpoint into controllers/checkpoints/<scenario>/<agent>/ with its KPIs")
     s.add_argument("--json", action="store_true", help="print one JSON object")

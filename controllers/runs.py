@@ -17,15 +17,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["make_envs", "evaluate_actor", "RunFolder", "score", "seed_everything"]
+__all__ = ["make_envs", "evaluate_actor", "evaluate_buildings", "validation_buildings", "RunFolder", "score",
+           "seed_everything"]
 
 #: the environment id the trainers learn through (its ``scenario`` option selects the scenario)
 ENV_ID = "cotwin/Microgrid-v0"
 
 
-def make_envs(scenario: str, num_envs: int, task, empc_factory=None, split: str = "train"):
+def make_envs(scenario: str, num_envs: int, task, empc_factory=None, split: str = "train", buildings=None):
     """The vector environment a trainer learns through: ``gym.make_vec`` of the registered id with the
-    task's options (the buildings stepped together by the batched plant)."""
+    task's options (the buildings stepped together by the batched plant); ``buildings``: the environment's
+    domain randomisation option (a building family's split, ``twin/env.py``)."""
     import gymnasium as gym
 
     import twin.env  # noqa: F401  (registers the ids)
@@ -35,6 +37,8 @@ def make_envs(scenario: str, num_envs: int, task, empc_factory=None, split: str 
 
         empc_factory = combo_empc
     extra = {"empc_factory": empc_factory} if empc_factory is not None else {}
+    if buildings is not None:
+        extra["buildings"] = buildings
     return gym.make_vec(ENV_ID, num_envs=num_envs, vectorization_mode="vector_entry_point", scenario=scenario,
                         split=split, **extra, **task.to_dict())
 
@@ -66,6 +70,30 @@ def evaluate_actor(actor, task_cfg, scenario, dates, *, seed: int = 0, name: str
     traj = simulate(scenario, ctrl, dates=list(dates), seed=seed)
     actor.train(was_training)
     return compute_kpis(traj), traj
+
+
+def validation_buildings(scenario, buildings: str | None) -> list:
+    """The buildings an actor is selected on: the scenario's plant, or with domain randomisation over the
+    building family (``buildings="train"``), the family's validation members (never trained on)."""
+    if buildings is None:
+        return [scenario]
+    if buildings != "train":
+        raise ValueError(f"hyperparameters.buildings must be None or 'train' (the family's training members), "
+                         f"got {buildings!r}")
+    from twin.family import split_members
+
+    return split_members(scenario, "validation")
+
+
+def evaluate_buildings(actor, task_cfg, scenarios, dates, *, seed: int = 0, name: str = "ddpg", empc_factory=None):
+    """The KPIs of :func:`evaluate_actor` on ``dates`` averaged over ``scenarios`` (the buildings an actor is
+    selected on); one scenario: its KPIs."""
+    runs = [evaluate_actor(actor, task_cfg, sc, dates, seed=seed, name=name, empc_factory=empc_factory)[0]
+            for sc in scenarios]
+    if len(runs) == 1:
+        return runs[0]
+    return {k: (float(np.mean([r[k] for r in runs])) if isinstance(v, (int, float)) and not isinstance(v, bool)
+                else v) for k, v in runs[0].items()}
 
 
 def _plain(obj):

@@ -21,7 +21,7 @@ import torch.nn.functional as F
 from twin.tasks import STATE_VERSION, TaskConfig
 
 from .replay_buffer import OUNoise, ReplayBuffer
-from .runs import RunFolder, evaluate_actor, make_envs, score, seed_everything
+from .runs import RunFolder, evaluate_actor, evaluate_buildings, make_envs, score, seed_everything, validation_buildings
 
 ALGORITHM = "td3"
 
@@ -78,6 +78,9 @@ class Hyperparameters:
     """Episodes between evaluations on the validation days."""
     threads: int = 1
     """torch intra-op threads (the machine is shared)."""
+    buildings: str | None = None
+    """Domain randomisation: ``train`` draws each episode's building from the building family's training
+    members and selects the actor on its validation members (``twin/family.py``); None: the scenario's plant."""
     task: TaskConfig = field(default_factory=TaskConfig)
     """The environment's task options: observation, action map and reward (twin/tasks.py)."""
 
@@ -172,7 +175,8 @@ def train(hp: Hyperparameters, out: str | None = None, *, agent: str = "ddpg", p
     sc = load_scenario(hp.scenario)
     val_dates = list(sc.validation_days) if hp.validation else []
     task_cfg = dataclasses.replace(hp.task, shaping_gamma=hp.gamma)  # the shaping uses the agent's discount
-    envs = make_envs(hp.scenario, hp.num_envs, task_cfg, empc_factory)
+    envs = make_envs(hp.scenario, hp.num_envs, task_cfg, empc_factory, buildings=hp.buildings)
+    val_buildings = validation_buildings(sc, hp.buildings)
     obs_shape, act_shape = envs.single_observation_space.shape, envs.single_action_space.shape
     B, A = hp.num_envs, obs_shape[0] if len(obs_shape) == 2 else 1  # agents sharing the policy per building
     obs_dim, act_dim = obs_shape[-1], act_shape[-1]
@@ -242,8 +246,8 @@ def train(hp: Hyperparameters, out: str | None = None, *, agent: str = "ddpg", p
             if val_dates and (episode >= next_eval or episode >= hp.episodes):
                 next_eval += hp.eval_every
                 t_eval = run.wall_s()
-                kpis, _ = evaluate_actor(actor, task_cfg, sc, val_dates, seed=hp.seed, name=agent,
-                                         empc_factory=empc_factory)
+                kpis = evaluate_buildings(actor, task_cfg, val_buildings, val_dates, seed=hp.seed, name=agent,
+                                          empc_factory=empc_factory)
                 s = score(kpis, task_cfg.comfort_weight_rs_per_kh)
                 row = {"episode": episode, "env_steps": env_steps, "wall_s": run.wall_s(),
                        "train_s": t_eval - eval_s, "val_total_cost_rs": kpis["total_cost_rs"],

@@ -15,7 +15,12 @@ never leaves its split, and a date outside it is an error. ``episode_days``: con
 per episode (default 1); the plant's state carries across midnight within an episode, so an episode over
 the test days reproduces ``cotwin simulate``. ``randomize_initial``: perturb the initial zone temperatures
 and SOC (default: on the train split only). ``forecast_error``: override the scenario's forecast error.
-``empc_factory``: the eMPC builder, for ``task="combo"``. Every other keyword is a task option
+``empc_factory``: the eMPC builder, for ``task="combo"``. ``buildings`` (domain randomisation): a split of the
+building family (``"train"``, ``"validation"`` or ``"held-out"``: ``twin/family.py``'s disjoint member sets
+around ``scenario``'s plant) or a list of scenarios (other buildings or seasons, same zones); each
+environment draws its episode's building from it at every reset, and a batch steps each building with its
+own parameters. The reset option ``building`` (an index into that list, or one per environment) pins the
+next episode's buildings; ``info["building"]`` names them. Every other keyword is a task option
 (:class:`~twin.tasks.TaskConfig`: ``task``, ``layout``, ``features``, ``normalize``, ``reward``,
 ``comfort_weight_rs_per_kh``, ``soc_shaping``, ``battery_mode``, ...); an unknown one is an error.
 
@@ -34,7 +39,7 @@ import numpy as np
 from gymnasium import spaces
 
 from .forecast import Forecaster
-from .plant import Command, PlantState, step_slot
+from .plant import Command, PlantState, SlotResult, step_buildings
 from .scenario import Scenario, load_scenario
 from .sim import observation_of
 from .tasks import Context, TaskConfig, make_task
@@ -68,32 +73,19 @@ def _as_date(value) -> dt.date:
         raise ValueError(f"options['date'] must be a date or YYYY-MM-DD, got {value!r}") from None
 
 
-class EnvCore:
-    """``num_envs`` buildings, each on its own episode of ``episode_days`` consecutive days of a split, all
-    at the same slot, stepped together by the batched plant; the task turns the plant's state and the
-    exogenous values into observations, actions into setpoints and slots into rewards.
+class _Building:
+    """One building an environment runs episodes on: its scenario, world, forecaster and task, the days of
+    the split, and its table of exogenous values (computed once per (date, slot))."""
 
-    The exogenous values of each (date, slot) are computed once, from the same observation and forecast a
-    controller gets under ``simulate`` (:func:`twin.sim.observation_of`, :class:`twin.forecast.Forecaster`).
-    """
-
-    def __init__(self, scenario: str | Scenario, num_envs: int = 1, *, split: str = "train",
-                 episode_days: int = 1, randomize_initial: bool | None = None, forecast_error: str | None = None,
-                 empc_factory=None, **task_options):
-        sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
-        if not (isinstance(num_envs, (int, np.integer)) and num_envs >= 1):
-            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+    def __init__(self, sc: Scenario, split: str, episode_days: int, forecast_error, cfg: TaskConfig,
+                 empc_factory):
         self.scenario, self.params = sc, sc.params
-        self.n = int(num_envs)
-        self.split = split
         self.days = split_days(sc, split)
-        if not (isinstance(episode_days, (int, np.integer)) and 1 <= episode_days <= len(self.days)):
+        if episode_days > len(self.days):
             raise ValueError(f"episode_days must be an integer in [1, {len(self.days)}] (the {split} days of "
                              f"{sc.name!r}), got {episode_days!r}")
-        self.episode_days = int(episode_days)
-        self.randomize = (split == "train") if randomize_initial is None else bool(randomize_initial)
-        self.cfg = TaskConfig.from_options(task_options)
-        self.task = make_task(sc, self.cfg, empc_factory)
+        self.starts = self.days[:len(self.days) - episode_days + 1]
+        self.task = make_task(sc, cfg, empc_factory)
         self.world = World(sc)
         self.world.prefetch(sorted(set(self.days) | {d + k * _DAY for d in self.days for k in (1, 2)}))
         self.forecaster = Forecaster(self.world, error=forecast_error)
@@ -102,16 +94,9 @@ class EnvCore:
         self._ids: dict[dt.date, int] = {}
         self._table = np.empty((0, self.spd, 0))
         self._blank = PlantState(np.zeros((1, sc.n_zones)), np.zeros(1), np.zeros(1))
-        self._exo_rows(sorted(set(self.days) | {d + _DAY for d in self.days}), 0)  # every date once, now
-        self.task.reset(self.n, None)
-        self.start = np.zeros(self.n, int)
-        self.day, self.slot, self.done = 0, 0, True
-        self.state: PlantState | None = None
-        self.obs_dates: list[dt.date] = []
-        self._dates, self._dates_day = [], -1
+        self.exo_rows(sorted(set(self.days) | {d + _DAY for d in self.days}), 0)  # every date once, now
 
-    # ---- exogenous values, once per (date, slot) ----
-    def _exo_rows(self, dates: list[dt.date], slot: int) -> np.ndarray:
+    def exo_rows(self, dates: list[dt.date], slot: int) -> np.ndarray:
         missing = [d for d in dict.fromkeys(dates) if d not in self._ids]
         if missing:
             rows = []
@@ -124,10 +109,100 @@ class EnvCore:
             self._table = new if self._table.size == 0 else np.concatenate([self._table, new])
         return self._table[[self._ids[d] for d in dates], slot]
 
+
+def _buildings_of(sc: Scenario, buildings) -> list[Scenario]:
+    """The scenarios of the ``buildings`` option: a family split's name (``train``, ``validation``,
+    ``held-out``: :func:`twin.family.split_members` around ``sc``) or a sequence of scenarios / names."""
+    from .family import FAMILY_SPLITS, split_members
+
+    if isinstance(buildings, str):
+        if buildings not in FAMILY_SPLITS:
+            raise ValueError(f"buildings must be a family split {tuple(FAMILY_SPLITS)} or a list of scenarios, "
+                             f"got {buildings!r}")
+        return split_members(sc, buildings)
+    out = [load_scenario(b) if isinstance(b, str) else b for b in buildings]
+    if not out or not all(isinstance(b, Scenario) for b in out):
+        raise ValueError(f"buildings must be a non-empty list of scenarios, got {buildings!r}")
+    bad = [b.name for b in out if b.n_zones != sc.n_zones or b.params.slot_s != sc.params.slot_s]
+    if bad:
+        raise ValueError(f"buildings must have {sc.n_zones} zones and {sc.params.slot_s} s slots like "
+                         f"{sc.name!r}, got {bad[0]!r}")
+    return out
+
+
+class EnvCore:
+    """``num_envs`` buildings, each on its own episode of ``episode_days`` consecutive days of a split, all
+    at the same slot, stepped together by the batched plant; the task turns the plant's state and the
+    exogenous values into observations, actions into setpoints and slots into rewards.
+
+    With ``buildings`` (domain randomisation), each environment draws, at each reset, the building of its
+    episode from that list (uniformly, from the environment's generator); the batch then holds different
+    buildings, each stepped with its own parameters, world and task (:func:`twin.plant.step_buildings`).
+    Without it every environment is ``scenario``'s plant. ``scenario`` gives the spaces either way.
+
+    The exogenous values of each (date, slot) are computed once, from the same observation and forecast a
+    controller gets under ``simulate`` (:func:`twin.sim.observation_of`, :class:`twin.forecast.Forecaster`).
+    """
+
+    def __init__(self, scenario: str | Scenario, num_envs: int = 1, *, split: str = "train",
+                 episode_days: int = 1, randomize_initial: bool | None = None, forecast_error: str | None = None,
+                 empc_factory=None, buildings=None, **task_options):
+        sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
+        if not (isinstance(num_envs, (int, np.integer)) and num_envs >= 1):
+            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        self.n = int(num_envs)
+        self.split = split
+        days = split_days(sc, split)
+        if not (isinstance(episode_days, (int, np.integer)) and 1 <= episode_days <= len(days)):
+            raise ValueError(f"episode_days must be an integer in [1, {len(days)}] (the {split} days of "
+                             f"{sc.name!r}), got {episode_days!r}")
+        self.episode_days = int(episode_days)
+        self.randomize = (split == "train") if randomize_initial is None else bool(randomize_initial)
+        self.cfg = TaskConfig.from_options(task_options)
+        members = [sc] if buildings is None else _buildings_of(sc, buildings)
+        if len(members) > 1 and self.cfg.task == "combo":
+            raise ValueError("buildings: task 'combo' keeps an eMPC per environment and runs on one building; "
+                             "domain randomisation is for the pure task")
+        self.buildings = [_Building(m, split, self.episode_days, forecast_error, self.cfg, empc_factory)
+                          for m in members]
+        ref = self.buildings[0]
+        self.scenario, self.params = ref.scenario, ref.params
+        self.days, self.task, self.world, self.forecaster = ref.days, ref.task, ref.world, ref.forecaster
+        self.horizon = ref.horizon
+        self.spd = ref.spd
+        for b in self.buildings:
+            b.task.reset(self.n, None)
+        self.member = np.zeros(self.n, int)
+        self._set_groups()
+        self.start = np.zeros(self.n, int)
+        self.day, self.slot, self.done = 0, 0, True
+        self.state: PlantState | None = None
+        self.obs_dates: list[dt.date] = []
+        self._dates, self._dates_day = [], -1
+
+    def _set_groups(self) -> None:
+        """(building index, its environments' rows) for the buildings drawn now."""
+        self.groups = [(int(m), np.nonzero(self.member == m)[0]) for m in np.unique(self.member)]
+
+    def building_names(self) -> list[str]:
+        """Each environment's building (its scenario's name) now."""
+        return [self.buildings[m].scenario.name for m in self.member.tolist()]
+
+    # ---- exogenous values, once per (date, slot) ----
+    def _exo_rows(self, dates: list[dt.date], slot: int) -> np.ndarray:
+        if len(self.groups) == 1:
+            return self.buildings[self.groups[0][0]].exo_rows(dates, slot)
+        parts = [(rows, self.buildings[m].exo_rows([dates[i] for i in rows], slot)) for m, rows in self.groups]
+        out = np.empty((len(dates), parts[0][1].shape[1]))
+        for rows, x in parts:
+            out[rows] = x
+        return out
+
     def dates(self) -> list[dt.date]:
         """Each building's date now."""
         if self._dates_day != self.day:
-            self._dates = [self.days[i + self.day] for i in self.start.tolist()]
+            self._dates = [self.buildings[m].days[i + self.day] for m, i in zip(self.member.tolist(),
+                                                                                  self.start.tolist(), strict=True)]
             self._dates_day = self.day
         return self._dates
 
@@ -135,8 +210,9 @@ class EnvCore:
         st, last = self.state, self.last
 
         def views(b):
-            return (observation_of(self.world, self.params, dates[b], slot, st, b, last),
-                    self.forecaster.forecast(dates[b], slot, self.horizon))
+            bd = self.buildings[self.member[b]]
+            return (observation_of(bd.world, bd.params, dates[b], slot, st, b, last),
+                    bd.forecaster.forecast(dates[b], slot, self.horizon))
 
         return Context(st.zone_temperature_c, st.soc, hvac_kw, self._exo_rows(dates, slot), views)
 
@@ -144,49 +220,85 @@ class EnvCore:
     def valid_starts(self) -> list[dt.date]:
         return self.days[:len(self.days) - self.episode_days + 1]
 
-    def reset(self, rng: np.random.Generator, dates=None, seed: int | None = None) -> None:
-        """New episodes for all buildings: from ``dates`` (one start date per building) or random ones."""
-        starts = self.valid_starts()
+    def reset(self, rng: np.random.Generator, dates=None, seed: int | None = None, buildings=None) -> None:
+        """New episodes for all environments: from ``dates`` (one start date per environment) or random
+        ones; on ``buildings`` (one index into the building list per environment) or, with several
+        buildings, on buildings drawn from ``rng``."""
+        nbd = len(self.buildings)
+        if buildings is not None:
+            m = np.asarray(buildings, int).reshape(-1)
+            if m.shape != (self.n,) or m.min() < 0 or m.max() >= nbd:
+                raise ValueError(f"options['building'] must be {self.n} indices in [0, {nbd}), got {buildings!r}")
+            self.member = m.copy()
+        elif nbd > 1:
+            self.member = rng.integers(nbd, size=self.n)
+        self._set_groups()
         if dates is None:
-            self.start = rng.integers(len(starts), size=self.n)
+            if nbd == 1:
+                self.start = rng.integers(len(self.buildings[0].starts), size=self.n)
+            else:
+                self.start = rng.integers(np.array([len(self.buildings[m].starts) for m in self.member.tolist()]))
         else:
-            idx = {d: i for i, d in enumerate(starts)}
-            bad = [d for d in dates if d not in idx]
-            if bad:
-                raise ValueError(
-                    f"date {bad[0].isoformat()} is not a start day of the {self.split} split of "
-                    f"{self.scenario.name!r}: {len(self.days)} days {self.days[0]} to {self.days[-1]}, an "
-                    f"episode of {self.episode_days} day(s) starts from {starts[0]} to {starts[-1]}")
-            self.start = np.array([idx[d] for d in dates])
+            start = np.zeros(self.n, int)
+            for b, (m, d) in enumerate(zip(self.member.tolist(), dates, strict=True)):
+                starts = self.buildings[m].starts
+                if d not in starts:
+                    days = self.buildings[m].days
+                    raise ValueError(
+                        f"date {d.isoformat()} is not a start day of the {self.split} split of "
+                        f"{self.buildings[m].scenario.name!r}: {len(days)} days {days[0]} to {days[-1]}, an "
+                        f"episode of {self.episode_days} day(s) starts from {starts[0]} to {starts[-1]}")
+                start[b] = starts.index(d)
+            self.start = start
         self._dates_day = -1
-        ini, p = self.scenario.initial, self.params
-        t0 = np.tile(np.asarray(ini.zone_temperature_c, float), (self.n, 1))
-        soc0 = np.full(self.n, ini.soc)
+        t0 = np.stack([np.asarray(self.buildings[m].scenario.initial.zone_temperature_c, float)
+                       for m in self.member.tolist()])
+        soc0 = np.array([self.buildings[m].scenario.initial.soc for m in self.member.tolist()], float)
+        dg0 = np.array([self.buildings[m].scenario.initial.dg_power_kw for m in self.member.tolist()], float)
         if self.randomize:
+            p = self.params
             t0 = t0 + rng.uniform(-1.5, 1.5, size=(self.n, 1)) + rng.normal(0, 0.3, size=(self.n, p.n_zones))
             bt = p.battery
             soc0 = rng.uniform(bt.soc_min + 0.1, bt.soc_max - 0.1, size=self.n)
-        self.state = PlantState(t0, soc0, np.full(self.n, ini.dg_power_kw))
+        self.state = PlantState(t0, soc0, dg0)
         self.last = None
         self.day, self.slot, self.done = 0, 0, False
         for b in range(self.n):
-            self.task.reset_one(b, seed)
+            self.buildings[self.member[b]].task.reset_one(b, seed)
         self.obs_dates = self.dates()
         self.ctx = self._context(self.obs_dates, 0, np.zeros(self.n))
         self.totals = {k: np.zeros(self.n) for k in EPISODE_KEYS}
 
     def observe(self) -> np.ndarray:
         """(B, *obs_shape) observations now (after the last slot of an episode: at 00:00 of the next day)."""
-        return self.task.observe(self.ctx)
+        return self._by_group(lambda task, rows, sub: task.observe(sub[0]), self.ctx)
+
+    def _by_group(self, fn, *ctxs):
+        """``fn(task, rows, contexts of those rows)`` for each building's rows, assembled in the batch's order."""
+        if len(self.groups) == 1:
+            return fn(self.buildings[self.groups[0][0]].task, np.arange(self.n), ctxs)
+        out = None
+        for m, rows in self.groups:
+            x = fn(self.buildings[m].task, rows, [_rows(c, rows) for c in ctxs])
+            if out is None:
+                out = np.empty((self.n,) + np.shape(x)[1:], np.asarray(x).dtype)
+            out[rows] = x
+        return out
 
     def step(self, actions):
         """Apply actions for the current slot; returns (agent rewards (B, agents), truncated, SlotResult)."""
         if self.done:
             raise RuntimeError("the episode is over: call reset() first")
         ctx, dates = self.ctx, self.dates()
-        flow, bat, dg = self.task.setpoints(actions, ctx)
-        inputs = self.world.slot_inputs(dates, self.slot)
-        self.state, res = step_slot(self.params, self.state, Command(flow, bat, dg), inputs)
+        actions = np.asarray(actions, float)
+        flow, bat, dg = (np.empty((self.n, self.scenario.n_zones)), np.empty(self.n), np.empty(self.n))
+        parts = []
+        for m, rows in self.groups:
+            bd = self.buildings[m]
+            sub = ctx if len(self.groups) == 1 else _rows(ctx, rows)
+            flow[rows], bat[rows], dg[rows] = bd.task.setpoints(actions[rows], sub)
+            parts.append((bd.params, rows, bd.world.slot_inputs([dates[i] for i in rows], self.slot)))
+        self.state, res = step_buildings(parts, self.state, Command(flow, bat, dg))
         self.last = res
         self.slot += 1
         if self.slot == self.spd:
@@ -196,7 +308,11 @@ class EnvCore:
         nxt_dates = [d + _DAY for d in dates] if truncated else self.dates() if self.slot == 0 else dates
         self.obs_dates = nxt_dates
         self.ctx = self._context(nxt_dates, self.slot, res.hvac_kw)
-        rewards = self.task.rewards(res, ctx, self.ctx)
+        if len(self.groups) == 1:
+            rewards = self.buildings[self.groups[0][0]].task.rewards(res, ctx, self.ctx)
+        else:
+            rewards = self._by_group(lambda task, rows, c: task.rewards(_result_rows(res, rows), c[0], c[1]),
+                                     ctx, self.ctx)
         t = self.totals
         t["r"] += rewards.sum(axis=1)
         t["l"] += 1
@@ -209,18 +325,42 @@ class EnvCore:
         return rewards, truncated, res
 
 
+def _rows(ctx: Context, rows: np.ndarray) -> Context:
+    """The context of some environments of a batch (their row ``b`` is the batch's ``rows[b]``)."""
+    views = None if ctx.views is None else (lambda b: ctx.views(int(rows[b])))
+    return Context(ctx.temperature_c[rows], ctx.soc[rows], np.asarray(ctx.hvac_kw)[rows], ctx.exo[rows], views)
+
+
+def _result_rows(res: SlotResult, rows: np.ndarray) -> SlotResult:
+    return SlotResult(**{k: v[rows] for k, v in res.as_dict().items()})
+
+
 def _start_dates(options: dict | None, n: int) -> list[dt.date] | None:
     if not options:
         return None
-    unknown = set(options) - {"date"}
+    unknown = set(options) - {"date", "building"}
     if unknown:
-        raise ValueError(f"unknown reset option(s) {sorted(unknown)}; known: ['date']")
+        raise ValueError(f"unknown reset option(s) {sorted(unknown)}; known: ['building', 'date']")
+    if "date" not in options:
+        return None
     d = options["date"]
     if isinstance(d, (list, tuple, np.ndarray)):
         if len(d) != n:
             raise ValueError(f"options['date'] must be one date or {n} dates (one per environment), got {len(d)}")
         return [_as_date(x) for x in d]
     return [_as_date(d)] * n
+
+
+def _start_buildings(options: dict | None, n: int):
+    """options['building']: one index into the environment's building list, or one per environment."""
+    if not options or options.get("building") is None:
+        return None
+    m = np.asarray(options["building"])
+    if m.ndim == 0:
+        m = np.full(n, m)
+    if m.dtype.kind not in "iu":
+        raise ValueError(f"options['building'] must be integer indices, got {options['building']!r}")
+    return m
 
 
 def _spaces(task) -> tuple[spaces.Box, spaces.Box]:
@@ -251,8 +391,9 @@ class MicrogridEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        self.core.reset(self.np_random, _start_dates(options, 1), seed)
-        return self.core.observe()[0], {"date": self.core.obs_dates[0].isoformat(), "slot": 0}
+        self.core.reset(self.np_random, _start_dates(options, 1), seed, _start_buildings(options, 1))
+        return self.core.observe()[0], {"date": self.core.obs_dates[0].isoformat(), "slot": 0,
+                                        "building": self.core.building_names()[0]}
 
     def step(self, action):
         rewards, truncated, res = self.core.step(np.asarray(action, float)[None])
@@ -293,9 +434,11 @@ class MicrogridVectorEnv(gym.vector.VectorEnv):
         if seed is not None:
             self._rng = np.random.default_rng(seed)
             self._seed = seed
-        self.core.reset(self._rng, _start_dates(options, self.num_envs), self._seed)
+        self.core.reset(self._rng, _start_dates(options, self.num_envs), self._seed,
+                        _start_buildings(options, self.num_envs))
         return self.core.observe(), {"date": np.array([d.isoformat() for d in self.core.dates()]),
-                                     "_date": self._mask}
+                                     "_date": self._mask, "building": np.array(self.core.building_names()),
+                                     "_building": self._mask}
 
     def step(self, actions):
         c = self.core

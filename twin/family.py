@@ -24,6 +24,20 @@ battery                   ``battery.capacity_kwh`` (and its power limits)     0.
 
 Internal gains vary through the load densities (so that the heat and the electrical load that makes it
 stay one), not through ``internal_gains_scale``, which is a model's parameter.
+
+Splits (learners that generalise)
+---------------------------------
+The members of :data:`FAMILY_SEED` are split into disjoint sets, so that a learner trained over the family
+(domain randomisation: the environment's ``buildings="train"`` option) is selected on buildings it never
+trained on and reported on buildings neither its training nor its selection saw:
+
+==============  ===============  ========================================================
+split           member indices   used for
+==============  ===============  ========================================================
+``train``       0 - 23           the buildings training episodes are drawn from
+``validation``  24 - 26          selecting the checkpoint (with the scenario's validation days)
+``held-out``    27 - 30          the generalisation table only (with the scenario's test days)
+==============  ===============  ========================================================
 """
 
 from __future__ import annotations
@@ -35,7 +49,8 @@ import numpy as np
 
 from .scenario import Scenario, ScenarioError, scenario_from_dict
 
-__all__ = ["FAMILY_RANGES", "FamilyRange", "building_family", "family_member", "parse_family"]
+__all__ = ["FAMILY_RANGES", "FamilyRange", "building_family", "family_member", "parse_family", "FAMILY_SEED",
+           "FAMILY_SPLITS", "family_split", "split_members"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,3 +142,25 @@ def parse_family(text: str) -> tuple[int, int]:
     if n < 1:
         raise ValueError(f"--family must have N >= 1 members, got {text!r}")
     return n, seed
+
+
+#: the family whose members the learners train, select and are reported on (see the module's splits)
+FAMILY_SEED = 0
+#: disjoint member indices of :data:`FAMILY_SEED` per split (see the module's table)
+FAMILY_SPLITS: dict[str, tuple[int, ...]] = {
+    "train": tuple(range(0, 24)),
+    "validation": tuple(range(24, 27)),
+    "held-out": tuple(range(27, 31)),
+}
+
+
+def family_split(split: str) -> tuple[int, ...]:
+    """The member indices of a split of the family (``train``, ``validation`` or ``held-out``)."""
+    if split not in FAMILY_SPLITS:
+        raise ValueError(f"family split must be one of {tuple(FAMILY_SPLITS)}, got {split!r}")
+    return FAMILY_SPLITS[split]
+
+
+def split_members(scenario: Scenario, split: str) -> list[Scenario]:
+    """The members of a split of the family of :data:`FAMILY_SEED` around ``scenario``'s plant."""
+    return [family_member(scenario, FAMILY_SEED, i) for i in family_split(split)]

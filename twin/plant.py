@@ -37,7 +37,8 @@ from .zones import zone_input_k_s, zone_transition
 #: a band edge no zone ever reaches (a slot without a comfort band) [C]
 _NO_BAND_C = 1e6
 
-__all__ = ["PlantState", "Command", "SlotInputs", "SlotResult", "CommandError", "step_slot", "validate_command"]
+__all__ = ["PlantState", "Command", "SlotInputs", "SlotResult", "CommandError", "step_slot", "validate_command",
+           "step_buildings"]
 
 
 class CommandError(ValueError):
@@ -513,3 +514,45 @@ def _general(params, t0, soc0, pdg0, flow, bat_cmd, dg_sp, outdoor, gains, non_h
     m["fuel"] = acc["fuel"]  # litres over the slot, not a mean
     m.update(t_end=t, t_mean=t_mean / n_sub, flow=flow_acc / n_sub, soc=soc, pdg=pdg, disc=discomfort, w_end=w)
     return m
+
+
+def step_buildings(parts, state: PlantState, command: Command):
+    """Advance a batch whose buildings differ (a training batch over a building family) by one slot.
+
+    ``parts`` is a list of ``(params, rows, inputs)``: the batch rows (an index array) that share one
+    building's parameters, and those rows' :class:`SlotInputs`. The rows of all parts partition the
+    batch. Each part goes through :func:`step_slot` with its own parameters (one code path for the physics;
+    a part's buildings are vectorised together); the state and the result come back in the batch's order.
+    One part holding every row, in order, is exactly :func:`step_slot`.
+    """
+    nb = state.batch
+    got = np.concatenate([np.asarray(r, int) for _, r, _ in parts]) if parts else np.zeros(0, int)
+    if np.sort(got).tolist() != list(range(nb)):
+        raise ValueError(f"step_buildings: the parts' rows must partition the batch of {nb}, "
+                         f"got {sorted(got.tolist())}")
+    if len(parts) == 1 and np.array_equal(parts[0][1], np.arange(nb)):
+        return step_slot(parts[0][0], state, command, parts[0][2])
+    out_state, out_res = None, {}
+    for params, rows, inputs in parts:
+        rows = np.asarray(rows, int)
+        sub_state = PlantState(state.zone_temperature_c[rows], state.soc[rows], state.dg_power_kw[rows],
+                               None if state.zone_humidity_kg_kg is None else state.zone_humidity_kg_kg[rows])
+        sub_cmd = Command(np.asarray(command.flow_kg_s, float)[rows], np.asarray(command.battery_kw, float)[rows],
+                          np.asarray(command.dg_kw, float)[rows])
+        st, res = step_slot(params, sub_state, sub_cmd, inputs)
+        if out_state is None:
+            def full(a):
+                return np.empty((nb,) + np.shape(a)[1:], np.asarray(a).dtype)
+            hum = None if st.zone_humidity_kg_kg is None else full(st.zone_humidity_kg_kg)
+            out_state = PlantState(full(st.zone_temperature_c), full(st.soc), full(st.dg_power_kw), hum)
+            out_res = {k: full(v) for k, v in res.as_dict().items()}
+        out_state.zone_temperature_c[rows] = st.zone_temperature_c
+        out_state.soc[rows] = st.soc
+        out_state.dg_power_kw[rows] = st.dg_power_kw
+        if out_state.zone_humidity_kg_kg is not None:
+            if st.zone_humidity_kg_kg is None:
+                raise ValueError("step_buildings: every part's plant must have a moisture model or none does")
+            out_state.zone_humidity_kg_kg[rows] = st.zone_humidity_kg_kg
+        for k, v in res.as_dict().items():
+            out_res[k][rows] = v
+    return out_state, SlotResult(**out_res)
