@@ -293,9 +293,13 @@ class Scenario:
         has."""
         raw = dict(self.raw)
         raw.pop("model", None)
+        family = raw.pop("family", None)  # a building family's member keeps its record (twin/family.py)
         if model is not None:
             raw["model"] = {"file": str(model)} if isinstance(model, (str, Path)) else _plain(model)
-        return scenario_from_dict(raw, name=self.name, source=self.source)
+        out = scenario_from_dict(raw, name=self.name, source=self.source)
+        if family is not None:
+            out.raw["family"] = family
+        return out
 
 
 # ------------------------------------------------------------------------------------------------

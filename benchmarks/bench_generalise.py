@@ -1,0 +1,237 @@
+"""Learners that generalise: every supervisor on buildings of the family that no learner trained or was
+selected on (issue 11's generalisation table).
+
+For each held-out member of the building family (``twin.family.FAMILY_SPLITS["held-out"]``, drawn around
+kolkata-summer's plant), on the same test days, in one run:
+
+- **MPC matched**: the integrated MPC told the building's own parameters (the yardstick);
+- **MPC wrong**: the MPC told the default building (kolkata-summer's ``[building]`` and ``[hvac]``, its
+  internal gain densities; the building's own PV and battery, which a site knows from their datasheets);
+- **MPC calibrated**: ``cotwin calibrate`` on a 21-day noisy recording of that building (``cotwin run``, the
+  rule controller, ``examples/calibration-summer.toml``'s sensors and April weeks, as bench_mismatch), the
+  wrong model as the prior, then the MPC on the calibrated model file;
+- **MPC calibrated + KF** (``--kf``): the same, offset-free from the Kalman filter's disturbance;
+- the learners: the shipped kolkata-summer agents (``ddpg``, ``td3``, trained on the default building
+  only) and the family-trained ones (``controllers/checkpoints/family/<agent>/``: domain randomisation
+  over the family's training members, selected on its validation members), model-free: no model to tell.
+
+Usage::
+
+    nice -n 10 python benchmarks/bench_generalise.py [--days 12] [--workers 2] [--kf] [--json] [--out R.json]
+
+Prints the table (total cost [Rs] / tdis [K h] per building and the mean), the ratio of the best learner
+to the calibrated MPC against the issue's aim (<= 1.1), then one JSON line whose keys carry units.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+ROOT = Path(__file__).resolve().parents[1]
+CALIBRATION_SCENARIO = ROOT / "examples" / "calibration-summer.toml"
+FAMILY_CHECKPOINTS = ROOT / "controllers" / "checkpoints" / "family"
+#: the issue's aim: the best learner's total cost over the calibrated MPC's, on held-out buildings
+AIM_RATIO = 1.1
+MPC_COLUMNS = ("MPC matched", "MPC wrong", "MPC calibrated", "MPC calibrated + KF")
+
+
+def learner_columns() -> dict[str, tuple[str, str | None]]:
+    """column -> (agent, checkpoint folder or None for the shipped kolkata-summer one)."""
+    cols = {"ddpg (summer)": ("ddpg", None), "td3 (summer)": ("td3", None)}
+    for agent in ("ddpg", "td3"):
+        if (FAMILY_CHECKPOINTS / agent / "actor.pt").exists():
+            cols[f"{agent} (family)"] = (agent, str(FAMILY_CHECKPOINTS / agent))
+    return cols
+
+
+def wrong_model(member) -> dict:
+    """The ``[model]`` table that tells a member's controllers the default building: kolkata-summer's
+    building and HVAC tables, and its internal gain densities (the member's over its factor); the member's
+    own PV and battery (merged from its plant)."""
+    from twin.scenario import load_scenario, model_tables
+
+    default = model_tables(load_scenario("kolkata-summer").params)
+    f = member.raw["family"]["factors"]["internal_gains"]
+    return {"building": default["building"], "hvac": default["hvac"], "internal_gains_scale": round(1.0 / f, 6)}
+
+
+def members(index: int):
+    """(the member of kolkata-summer, the same building under examples/calibration-summer.toml's sensors)."""
+    from twin.family import FAMILY_SEED, family_member
+    from twin.scenario import load_scenario
+
+    return (family_member(load_scenario("kolkata-summer"), FAMILY_SEED, index),
+            family_member(load_scenario(str(CALIBRATION_SCENARIO)), FAMILY_SEED, index))
+
+
+def _plain_raw(sc) -> dict:
+    return {k: v for k, v in sc.raw.items() if k != "family"}
+
+
+def calibrate_member(job: tuple) -> tuple:
+    """(index, folder) -> (index, model file, calibration result): record 21 noisy days of the member with
+    the rule controller (a live ``cotwin run``), calibrate from the recording with the wrong model as prior."""
+    index, folder = job
+    import tomli_w
+
+    from bridge.calibrate_commands import run_calibrate
+    from bridge.launcher import RunOptions, run
+
+    folder = Path(folder)
+    plant, calib = members(index)
+    scen = folder / f"member-{index}.toml"
+    scen.write_text(tomli_w.dumps(_plain_raw(calib)))
+    prior = folder / f"prior-{index}.toml"
+    prior.write_text(tomli_w.dumps({**_plain_raw(calib), "name": f"prior-{index}", "model": wrong_model(plant)}))
+    t0 = time.perf_counter()
+    rec = folder / f"member-{index}.rrd"
+    model = folder / f"model-{index}.toml"
+    for attempt in (1, 2):  # a recording cut short (seen once on the loaded machine) is made again, once
+        res = run(RunOptions(scenario=str(scen), controller="rule", days=21, record=str(rec), progress=False,
+                             verbose=False))
+        if not res.get("complete"):
+            raise RuntimeError(f"bench_generalise: the recording of member {index} did not complete: "
+                               f"{res.get('exit_codes')}")
+        t_rec = time.perf_counter() - t0
+        try:
+            cal = run_calibrate(rec, model, prior=str(prior), validation_days=7)
+            break
+        except ValueError as e:
+            if attempt == 2 or "the source holds" not in str(e):
+                raise
+            print(f"bench_generalise: the recording of member {index} is short ({e}); recording again",
+                  file=sys.stderr, flush=True)
+    cal["record_s"] = t_rec
+    cal["record_attempts"] = attempt
+    return index, str(model), cal
+
+
+def closed_loop(job: tuple) -> tuple:
+    """(index, column, model table / file / None, controller, options, days) -> (index, column, KPIs)."""
+    index, col, model, controller, options, days = job
+    from controllers.base import make_controller
+    from twin.kpi import compute_kpis
+    from twin.sim import simulate
+
+    plant, _ = members(index)
+    sc = plant.with_model(model) if model is not None else plant
+    t0 = time.perf_counter()
+    traj = simulate(sc, make_controller(controller, **options), dates=sc.test_days[:days])
+    k = compute_kpis(traj)
+    return index, col, {"total_cost_rs": k["total_cost_rs"], "tdis_kh": k["tdis_kh"], "cost_rs": k["cost_rs"],
+                        "wall_s": time.perf_counter() - t0}
+
+
+def main(argv=None) -> int:
+    from twin.family import family_split
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--days", type=int, default=12, help="test days (default all 12 of kolkata-summer)")
+    ap.add_argument("--buildings", type=int, help="the first N held-out buildings (default all)")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--kf", action="store_true", help="also the calibrated MPC with the Kalman filter's disturbance")
+    ap.add_argument("--no-calibration", action="store_true", help="skip the recordings and the calibrated MPC")
+    ap.add_argument("--out", help="write the results JSON here")
+    ap.add_argument("--json", action="store_true", help="only the JSON line")
+    args = ap.parse_args(argv)
+    t_start = time.perf_counter()
+    held = list(family_split("held-out"))[: args.buildings]
+    folder = Path(tempfile.mkdtemp(prefix="bench_generalise-"))
+    learners = learner_columns()
+    jobs = []
+    for i in held:
+        plant, _ = members(i)
+        jobs += [(i, "MPC matched", None, "mpc", {}, args.days),
+                 (i, "MPC wrong", wrong_model(plant), "mpc", {}, args.days)]
+        jobs += [(i, col, None, agent, {"checkpoint": ck} if ck else {}, args.days)
+                 for col, (agent, ck) in learners.items()]
+    results: dict[int, dict] = {i: {} for i in held}
+    calibrations: dict[int, dict] = {}
+    done, total = 0, len(jobs) + (0 if args.no_calibration else len(held) * (2 + args.kf))
+
+    def report(i, col, k):
+        nonlocal done
+        done += 1
+        results[i][col] = k
+        print(f"[{done}/{total}] building {i} / {col}: {k['total_cost_rs']:,.0f} Rs, {k['tdis_kh']:.2f} K h "
+              f"({k['wall_s']:.0f} s)", file=sys.stderr, flush=True)
+
+    with cf.ProcessPoolExecutor(max_workers=args.workers) as ex:
+        futs = [ex.submit(closed_loop, j) for j in jobs]
+        # the recordings (live runs) and calibrations here, one after the other, while the pool runs the loops
+        for i in [] if args.no_calibration else held:
+            i, model, cal = calibrate_member((i, str(folder)))
+            done += 1
+            calibrations[i] = {"model": model, **cal}
+            print(f"[{done}/{total}] building {i}: recorded in {cal['record_s']:.0f} s, calibrated in "
+                  f"{cal['elapsed_s']:.1f} s, 24 h RMSE max {max(cal['validation']['day_rmse_c']):.3f} K",
+                  file=sys.stderr, flush=True)
+            futs.append(ex.submit(closed_loop, (i, "MPC calibrated", model, "mpc", {}, args.days)))
+            if args.kf:
+                futs.append(ex.submit(closed_loop, (i, "MPC calibrated + KF", model, "mpc", {"observer": "kalman"},
+                                                    args.days)))
+        for f in cf.as_completed(futs):
+            report(*f.result())
+
+    cols = [c for c in MPC_COLUMNS if any(c in r for r in results.values())] + list(learners)
+    mean = {c: {k: sum(results[i][c][k] for i in held) / len(held) for k in ("total_cost_rs", "tdis_kh")}
+            for c in cols}
+    best = min(learners, key=lambda c: mean[c]["total_cost_rs"])
+    ref = "MPC calibrated" if "MPC calibrated" in mean else "MPC matched"
+    ratio = mean[best]["total_cost_rs"] / mean[ref]["total_cost_rs"]
+    per_building = {i: min(results[i][c]["total_cost_rs"] for c in learners) / results[i][ref]["total_cost_rs"]
+                    for i in held}
+    if not args.json:
+        print(f"\nbench_generalise: {len(held)} held-out buildings of the family (members {held}), "
+              f"{args.days} kolkata-summer test day(s) each; total cost [Rs] / tdis [K h]")
+        w = max(16, max(len(c) for c in cols) + 2)
+        print(f"{'building':<10}" + "".join(f"{c:>{w}}" for c in cols))
+        for i in held:
+            r = results[i]
+            print(f"{i:<10}" + "".join(f"{r[c]['total_cost_rs']:>{w - 8},.0f} / {r[c]['tdis_kh']:5.2f}" for c in cols))
+        print(f"{'mean':<10}" + "".join(f"{mean[c]['total_cost_rs']:>{w - 8},.0f} / {mean[c]['tdis_kh']:5.2f}"
+                                        for c in cols))
+        print(f"\nbest learner on the mean: {best}, {ratio:.3f} x the {ref}'s total cost (aim <= {AIM_RATIO}: "
+              f"{'meets' if ratio <= AIM_RATIO else 'misses'}); per building "
+              + ", ".join(f"{i}: {r:.3f}" for i, r in per_building.items()))
+        for c in cols:
+            print(f"  {c:<22} {mean[c]['total_cost_rs'] / mean[ref]['total_cost_rs']:.3f} x {ref}")
+        for i, cal in sorted(calibrations.items()):
+            ce = [abs(p["value"] / p["truth"] - 1) for p in cal["parameters"] if p["name"] == "capacitance"]
+            ue = [abs(p["value"] / p["truth"] - 1) for p in cal["parameters"] if p["name"] == "envelope_ua"]
+            print(f"  calibration of building {i}: C {max(ce):.1%}  UA {max(ue):.1%}  24 h RMSE max "
+                  f"{max(cal['validation']['day_rmse_c']):.3f} K  ({cal['record_s']:.0f} s recording, "
+                  f"{cal['elapsed_s']:.1f} s calibration)")
+    line = {"days": args.days, "held_out_members": held, "best_learner": best, "reference": ref,
+            "best_learner_over_reference_ratio": ratio, "aim_ratio": AIM_RATIO}
+    for c in cols:
+        line[f"mean|{c}|total_cost_rs"] = mean[c]["total_cost_rs"]
+        line[f"mean|{c}|tdis_kh"] = mean[c]["tdis_kh"]
+        for i in held:
+            line[f"{i}|{c}|total_cost_rs"] = results[i][c]["total_cost_rs"]
+            line[f"{i}|{c}|tdis_kh"] = results[i][c]["tdis_kh"]
+    for i, cal in calibrations.items():
+        line[f"{i}|calibration_s"] = cal["elapsed_s"]
+        line[f"{i}|record_s"] = cal["record_s"]
+        line[f"{i}|day_rmse_max_k"] = max(cal["validation"]["day_rmse_c"])
+    line["wall_s"] = time.perf_counter() - t_start
+    if args.out:
+        Path(args.out).write_text(json.dumps({"results": {str(k): v for k, v in results.items()}, "line": line,
+                                              "calibrations": {str(k): v for k, v in calibrations.items()}},
+                                             indent=2, default=str))
+    print(json.dumps(line))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
