@@ -3,6 +3,7 @@ building per episode and environment, and a batch of different buildings stepped
 parameters (against a single-building run of each)."""
 
 import datetime as dt
+import json
 
 import numpy as np
 import pytest
@@ -12,6 +13,7 @@ from twin.env import MicrogridEnv, MicrogridVectorEnv
 from twin.family import FAMILY_SEED, FAMILY_SPLITS, family_member, family_split, split_members
 from twin.plant import Command, PlantState, step_buildings, step_slot
 from twin.scenario import load_scenario, scenario_from_dict
+from twin.tasks import TaskConfig
 from twin.world import World
 
 
@@ -141,3 +143,42 @@ def test_buildings_option_refuses_bad_values(short):
     env = MicrogridVectorEnv(2, short, buildings=[short, family_member(short, 0, 0)])
     with pytest.raises(ValueError, match=r"options\['building'\] must be 2 indices in \[0, 2\)"):
         env.reset(seed=0, options={"building": [0, 5]})
+
+
+def test_with_model_keeps_a_members_record(short):
+    m = family_member(short, FAMILY_SEED, 5)
+    told = m.with_model({"capacitance_scale": 0.5})
+    assert told.raw["family"] == m.raw["family"]
+    assert told.params == m.params and told.model_params.building != m.params.building
+
+
+SHORT_TOML = """name = "short"
+extends = "kolkata-summer"
+[days]
+train = { start = "2024-04-01", end = "2024-04-04" }
+validation = 1
+test = { start = "2024-05-20", end = "2024-05-20" }
+"""
+
+
+@pytest.mark.slow
+def test_family_training_is_deterministic_and_selects_on_the_validation_members(tmp_path):
+    """Two tiny trainings over the family's training members with one seed write the same actor.pt; the
+    selection's KPIs are the mean over the family's validation members, not the default building's."""
+    from controllers.runs import evaluate_actor, run_train
+
+    path = tmp_path / "short.toml"
+    path.write_text(SHORT_TOML)
+    kw = dict(num_envs=2, learning_starts=64, batch_size=32, hidden=32, validation=True, eval_every=2,
+              updates_per_step=1, buildings="train")
+    a = run_train("ddpg", str(path), episodes=2, seed=3, out=str(tmp_path / "a"), test_days=1, **kw)
+    b = run_train("ddpg", str(path), episodes=2, seed=3, out=str(tmp_path / "b"), test_days=1, **kw)
+    assert [r["return"] for r in a["run"].episodes] == [r["return"] for r in b["run"].episodes]
+    assert (tmp_path / "a" / "actor.pt").read_bytes() == (tmp_path / "b" / "actor.pt").read_bytes()
+    sc = load_scenario(str(path))
+    cfg = TaskConfig(**json.loads((tmp_path / "a" / "config.json").read_text())["task"])
+    per = [evaluate_actor(a["actor"], cfg, m, sc.validation_days, seed=3)[0]["total_cost_rs"]
+           for m in split_members(sc, "validation")]
+    own = evaluate_actor(a["actor"], cfg, sc, sc.validation_days, seed=3)[0]["total_cost_rs"]
+    assert_allclose(a["validation_kpis"]["total_cost_rs"], np.mean(per), rtol=1e-12)
+    assert abs(own - np.mean(per)) > 1.0
