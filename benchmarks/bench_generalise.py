@@ -65,10 +65,14 @@ def wrong_model(member) -> dict:
     return {"building": default["building"], "hvac": default["hvac"], "internal_gains_scale": round(1.0 / f, 6)}
 
 
-def members(index: int):
-    """(the member of kolkata-summer, the same building under examples/calibration-summer.toml's sensors)."""
+def members(index):
+    """(the member of kolkata-summer, the same building under examples/calibration-summer.toml's sensors);
+    ``"default"``: kolkata-summer's own plant (the mismatch table's building)."""
     from twin.family import FAMILY_SEED, family_member
     from twin.scenario import load_scenario
+
+    if index == "default":
+        return load_scenario("kolkata-summer"), load_scenario(str(CALIBRATION_SCENARIO))
 
     return (family_member(load_scenario("kolkata-summer"), FAMILY_SEED, index),
             family_member(load_scenario(str(CALIBRATION_SCENARIO)), FAMILY_SEED, index))
@@ -141,6 +145,11 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--kf", action="store_true", help="also the calibrated MPC with the Kalman filter's disturbance")
     ap.add_argument("--no-calibration", action="store_true", help="skip the recordings and the calibrated MPC")
+    ap.add_argument("--no-default", action="store_true",
+                    help="skip the default building's row (the matched MPC and the learners on kolkata-summer's "
+                         "plant: the learners' column of bench_mismatch's table, which no told model changes)")
+    ap.add_argument("--learners-only", action="store_true",
+                    help="only the learners' columns (no MPC, no recording): a learner shipped after a full run")
     ap.add_argument("--out", help="write the results JSON here")
     ap.add_argument("--json", action="store_true", help="only the JSON line")
     args = ap.parse_args(argv)
@@ -151,12 +160,19 @@ def main(argv=None) -> int:
     jobs = []
     for i in held:
         plant, _ = members(i)
-        jobs += [(i, "MPC matched", None, "mpc", {}, args.days),
-                 (i, "MPC wrong", wrong_model(plant), "mpc", {}, args.days)]
+        if not args.learners_only:
+            jobs += [(i, "MPC matched", None, "mpc", {}, args.days),
+                     (i, "MPC wrong", wrong_model(plant), "mpc", {}, args.days)]
         jobs += [(i, col, None, agent, {"checkpoint": ck} if ck else {}, args.days)
                  for col, (agent, ck) in learners.items()]
-    results: dict[int, dict] = {i: {} for i in held}
+    if not args.no_default:
+        jobs += [] if args.learners_only else [("default", "MPC matched", None, "mpc", {}, args.days)]
+        jobs += [("default", col, None, agent, {"checkpoint": ck} if ck else {}, args.days)
+                 for col, (agent, ck) in learners.items()]
+    results: dict = {i: {} for i in held + ([] if args.no_default else ["default"])}
     calibrations: dict[int, dict] = {}
+    if args.learners_only:
+        args.no_calibration = True
     done, total = 0, len(jobs) + (0 if args.no_calibration else len(held) * (2 + args.kf))
 
     def report(i, col, k):
@@ -165,6 +181,9 @@ def main(argv=None) -> int:
         results[i][col] = k
         print(f"[{done}/{total}] building {i} / {col}: {k['total_cost_rs']:,.0f} Rs, {k['tdis_kh']:.2f} K h "
               f"({k['wall_s']:.0f} s)", file=sys.stderr, flush=True)
+        if args.out:  # what is done so far, in case the run is cut short
+            Path(args.out + ".partial").write_text(json.dumps({"results": {str(a): v for a, v in results.items()}},
+                                                              indent=2))
 
     with cf.ProcessPoolExecutor(max_workers=args.workers) as ex:
         futs = [ex.submit(closed_loop, j) for j in jobs]
@@ -187,7 +206,7 @@ def main(argv=None) -> int:
     mean = {c: {k: sum(results[i][c][k] for i in held) / len(held) for k in ("total_cost_rs", "tdis_kh")}
             for c in cols}
     best = min(learners, key=lambda c: mean[c]["total_cost_rs"])
-    ref = "MPC calibrated" if "MPC calibrated" in mean else "MPC matched"
+    ref = "MPC calibrated" if "MPC calibrated" in mean else "MPC matched" if "MPC matched" in mean else best
     ratio = mean[best]["total_cost_rs"] / mean[ref]["total_cost_rs"]
     per_building = {i: min(results[i][c]["total_cost_rs"] for c in learners) / results[i][ref]["total_cost_rs"]
                     for i in held}
@@ -201,6 +220,11 @@ def main(argv=None) -> int:
             print(f"{i:<10}" + "".join(f"{r[c]['total_cost_rs']:>{w - 8},.0f} / {r[c]['tdis_kh']:5.2f}" for c in cols))
         print(f"{'mean':<10}" + "".join(f"{mean[c]['total_cost_rs']:>{w - 8},.0f} / {mean[c]['tdis_kh']:5.2f}"
                                         for c in cols))
+        if "default" in results:
+            r = results["default"]
+            print(f"{'default':<10}" + "".join(f"{r[c]['total_cost_rs']:>{w - 8},.0f} / {r[c]['tdis_kh']:5.2f}"
+                                               if c in r else f"{'-':>{w}}" for c in cols)
+                  + "   (kolkata-summer's own plant: no wrong model to tell, not in the mean)")
         print(f"\nbest learner on the mean: {best}, {ratio:.3f} x the {ref}'s total cost (aim <= {AIM_RATIO}: "
               f"{'meets' if ratio <= AIM_RATIO else 'misses'}); per building "
               + ", ".join(f"{i}: {r:.3f}" for i, r in per_building.items()))
@@ -220,6 +244,9 @@ def main(argv=None) -> int:
         for i in held:
             line[f"{i}|{c}|total_cost_rs"] = results[i][c]["total_cost_rs"]
             line[f"{i}|{c}|tdis_kh"] = results[i][c]["tdis_kh"]
+    for c, k in results.get("default", {}).items():
+        line[f"default|{c}|total_cost_rs"] = k["total_cost_rs"]
+        line[f"default|{c}|tdis_kh"] = k["tdis_kh"]
     for i, cal in calibrations.items():
         line[f"{i}|calibration_s"] = cal["elapsed_s"]
         line[f"{i}|record_s"] = cal["record_s"]
