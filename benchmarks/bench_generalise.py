@@ -7,9 +7,11 @@ kolkata-summer's plant), on the same test days, in one run:
 - **MPC matched**: the integrated MPC told the building's own parameters (the yardstick);
 - **MPC wrong**: the MPC told the default building (kolkata-summer's ``[building]`` and ``[hvac]``, its
   internal gain densities; the building's own PV and battery, which a site knows from their datasheets);
-- **MPC calibrated**: ``cotwin calibrate`` on a 21-day noisy recording of that building (``cotwin run``, the
-  rule controller, ``examples/calibration-summer.toml``'s sensors and April weeks, as bench_mismatch), the
-  wrong model as the prior, then the MPC on the calibrated model file;
+- **MPC calibrated**: ``cotwin calibrate`` on 21 days of that building under the rule controller
+  (``examples/calibration-summer.toml``'s April weeks: 14 identify, 7 validate) with the wrong model as the
+  prior, then the MPC on the calibrated model file. The data: by default a simulated trajectory with that
+  scenario's sensor noise added (``--calibration-source trajectory``); ``recording`` makes a live noisy
+  ``cotwin run`` recording instead, as bench_mismatch does (minutes per building on a loaded machine);
 - **MPC calibrated + KF** (``--kf``): the same, offset-free from the Kalman filter's disturbance;
 - the learners: the shipped kolkata-summer agents (``ddpg``, ``td3``, trained on the default building
   only) and the family-trained ones (``controllers/checkpoints/family/<agent>/``: domain randomisation
@@ -82,14 +84,40 @@ def _plain_raw(sc) -> dict:
     return {k: v for k, v in sc.raw.items() if k != "family"}
 
 
+def noisy_trajectory(calib, path: Path, index: int) -> Path:
+    """21 days of the member under the rule controller (``cotwin simulate``, the calibration scenario's
+    April weeks) written as a trajectory file with the calibration scenario's sensor noise added to what
+    ``cotwin calibrate`` reads from it: the zone temperatures (0.3 C), the outdoor temperature (0.5 C) and
+    the HVAC meter (0.2 kW), seeded by the member's index. No dropouts; the coil's latent load is the
+    plant's (a recording gives it from humidity readings only)."""
+    import numpy as np
+
+    from controllers.base import make_controller
+    from twin.sim import simulate
+
+    traj = simulate(calib, make_controller("rule"), dates=list(calib.test_days)[:21], seed=0)
+    sens = calib.raw.get("sensors", {})
+    rng = np.random.default_rng([13, int(index)])
+    n = len(traj)
+    for z in traj.zone_names:
+        for col in ("zone_temperature_start_c", "zone_temperature_c"):
+            traj.columns[f"{col}.{z}"] = traj.columns[f"{col}.{z}"] + rng.normal(
+                0.0, float(sens.get("temperature_noise_c", 0.3)), n)
+    traj.columns["outdoor_c"] = traj.columns["outdoor_c"] + rng.normal(0.0, float(sens.get("outdoor_noise_c", 0.5)), n)
+    traj.columns["hvac_kw"] = traj.columns["hvac_kw"] + rng.normal(0.0, float(sens.get("power_noise_kw", 0.2)), n)
+    traj.save(path)
+    return path
+
+
 def calibrate_member(job: tuple) -> tuple:
-    """(index, folder) -> (index, model file, calibration result): record 21 noisy days of the member with
-    the rule controller (a live ``cotwin run``), calibrate from the recording with the wrong model as prior."""
-    index, folder = job
+    """(index, folder, source) -> (index, model file, calibration result): 21 days of the member with the
+    rule controller, calibrated with the wrong model as prior. ``source``: ``trajectory`` (a simulated
+    trajectory with sensor noise added, :func:`noisy_trajectory`) or ``recording`` (a live ``cotwin run``
+    with the scenario's noisy sensors, as bench_mismatch)."""
+    index, folder, source = job
     import tomli_w
 
     from bridge.calibrate_commands import run_calibrate
-    from bridge.launcher import RunOptions, run
 
     folder = Path(folder)
     plant, calib = members(index)
@@ -97,12 +125,22 @@ def calibrate_member(job: tuple) -> tuple:
     scen.write_text(tomli_w.dumps(_plain_raw(calib)))
     prior = folder / f"prior-{index}.toml"
     prior.write_text(tomli_w.dumps({**_plain_raw(calib), "name": f"prior-{index}", "model": wrong_model(plant)}))
-    t0 = time.perf_counter()
-    rec = folder / f"member-{index}.rrd"
     model = folder / f"model-{index}.toml"
-    for attempt in (1, 2):  # a recording cut short (seen once on the loaded machine) is made again, once
+    t0 = time.perf_counter()
+    if source == "trajectory":
+        data = noisy_trajectory(calib, folder / f"member-{index}.csv", index)
+        cal = run_calibrate(data, model, prior=str(prior), validation_days=7)
+        cal["record_s"], cal["record_attempts"] = time.perf_counter() - t0 - cal["elapsed_s"], 1
+        return index, str(model), cal
+    from bridge.launcher import RunOptions, run
+
+    rec = folder / f"member-{index}.rrd"
+    # The realtime clock paces the twin (0.2 s, then 0.4 s a slot) so that the recorder keeps up on a loaded
+    # machine: in lockstep the twin outran it and its 2 s drain at the end dropped the last two weeks (seen
+    # twice here with 12+ runnable processes on 2 cores; counted in the run's recorder.dropped_at_exit).
+    for attempt, slot_wall_s in ((1, 0.2), (2, 0.4)):
         res = run(RunOptions(scenario=str(scen), controller="rule", days=21, record=str(rec), progress=False,
-                             verbose=False))
+                             verbose=False, clock="realtime", speed=calib.params.slot_s / slot_wall_s))
         if not res.get("complete"):
             raise RuntimeError(f"bench_generalise: the recording of member {index} did not complete: "
                                f"{res.get('exit_codes')}")
@@ -117,7 +155,22 @@ def calibrate_member(job: tuple) -> tuple:
                   file=sys.stderr, flush=True)
     cal["record_s"] = t_rec
     cal["record_attempts"] = attempt
+    cal["recorder"] = res.get("recorder")
     return index, str(model), cal
+
+
+def model_errors(index: int, model: str) -> dict:
+    """Largest relative error over the zones of the calibrated model's capacitances and envelope
+    conductances against the building's own (its plant's parameters, which the calibration never saw)."""
+    import numpy as np
+
+    from controllers.base import controller_model
+
+    plant, _ = members(index)
+    told = controller_model(plant.with_model(model)).building
+    true = plant.params.building
+    return {"c_err_max": float(np.max(np.abs(told.capacitance_kj_k / true.capacitance_kj_k - 1))),
+            "ua_err_max": float(np.max(np.abs(told.ua_exterior_kw_k / true.ua_exterior_kw_k - 1)))}
 
 
 def closed_loop(job: tuple) -> tuple:
@@ -145,6 +198,9 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--kf", action="store_true", help="also the calibrated MPC with the Kalman filter's disturbance")
     ap.add_argument("--no-calibration", action="store_true", help="skip the recordings and the calibrated MPC")
+    ap.add_argument("--calibration-source", choices=["trajectory", "recording"], default="trajectory",
+                    help="what each building is calibrated from: a simulated trajectory with sensor noise added "
+                         "(default) or a live recording (cotwin run; several minutes each on a loaded machine)")
     ap.add_argument("--no-default", action="store_true",
                     help="skip the default building's row (the matched MPC and the learners on kolkata-summer's "
                          "plant: the learners' column of bench_mismatch's table, which no told model changes)")
@@ -189,10 +245,10 @@ def main(argv=None) -> int:
         futs = [ex.submit(closed_loop, j) for j in jobs]
         # the recordings (live runs) and calibrations here, one after the other, while the pool runs the loops
         for i in [] if args.no_calibration else held:
-            i, model, cal = calibrate_member((i, str(folder)))
+            i, model, cal = calibrate_member((i, str(folder), args.calibration_source))
             done += 1
-            calibrations[i] = {"model": model, **cal}
-            print(f"[{done}/{total}] building {i}: recorded in {cal['record_s']:.0f} s, calibrated in "
+            calibrations[i] = {"model": model, **cal, **model_errors(i, model)}
+            print(f"[{done}/{total}] building {i}: data in {cal['record_s']:.0f} s, calibrated in "
                   f"{cal['elapsed_s']:.1f} s, 24 h RMSE max {max(cal['validation']['day_rmse_c']):.3f} K",
                   file=sys.stderr, flush=True)
             futs.append(ex.submit(closed_loop, (i, "MPC calibrated", model, "mpc", {}, args.days)))
@@ -231,12 +287,12 @@ def main(argv=None) -> int:
         for c in cols:
             print(f"  {c:<22} {mean[c]['total_cost_rs'] / mean[ref]['total_cost_rs']:.3f} x {ref}")
         for i, cal in sorted(calibrations.items()):
-            ce = [abs(p["value"] / p["truth"] - 1) for p in cal["parameters"] if p["name"] == "capacitance"]
-            ue = [abs(p["value"] / p["truth"] - 1) for p in cal["parameters"] if p["name"] == "envelope_ua"]
-            print(f"  calibration of building {i}: C {max(ce):.1%}  UA {max(ue):.1%}  24 h RMSE max "
-                  f"{max(cal['validation']['day_rmse_c']):.3f} K  ({cal['record_s']:.0f} s recording, "
+            ce, ue = cal["c_err_max"], cal["ua_err_max"]
+            print(f"  calibration of building {i}: C {ce:.1%}  UA {ue:.1%}  24 h RMSE max "
+                  f"{max(cal['validation']['day_rmse_c']):.3f} K  ({cal['record_s']:.0f} s making the data, "
                   f"{cal['elapsed_s']:.1f} s calibration)")
-    line = {"days": args.days, "held_out_members": held, "best_learner": best, "reference": ref,
+    line = {"days": args.days, "held_out_members": held, "calibration_source": args.calibration_source,
+            "best_learner": best, "reference": ref,
             "best_learner_over_reference_ratio": ratio, "aim_ratio": AIM_RATIO}
     for c in cols:
         line[f"mean|{c}|total_cost_rs"] = mean[c]["total_cost_rs"]
@@ -251,6 +307,8 @@ def main(argv=None) -> int:
         line[f"{i}|calibration_s"] = cal["elapsed_s"]
         line[f"{i}|record_s"] = cal["record_s"]
         line[f"{i}|day_rmse_max_k"] = max(cal["validation"]["day_rmse_c"])
+        line[f"{i}|c_err_max_pct"] = 100 * cal["c_err_max"]
+        line[f"{i}|ua_err_max_pct"] = 100 * cal["ua_err_max"]
     line["wall_s"] = time.perf_counter() - t_start
     if args.out:
         Path(args.out).write_text(json.dumps({"results": {str(k): v for k, v in results.items()}, "line": line,
