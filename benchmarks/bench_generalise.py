@@ -204,6 +204,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-default", action="store_true",
                     help="skip the default building's row (the matched MPC and the learners on kolkata-summer's "
                          "plant: the learners' column of bench_mismatch's table, which no told model changes)")
+    ap.add_argument("--models", help="a folder of model-<member>.toml files an earlier run calibrated (the same "
+                                     "seeded data give the same files): use them instead of calibrating again")
     ap.add_argument("--learners-only", action="store_true",
                     help="only the learners' columns (no MPC, no recording): a learner shipped after a full run")
     ap.add_argument("--out", help="write the results JSON here")
@@ -245,7 +247,16 @@ def main(argv=None) -> int:
         futs = [ex.submit(closed_loop, j) for j in jobs]
         # the recordings (live runs) and calibrations here, one after the other, while the pool runs the loops
         for i in [] if args.no_calibration else held:
-            i, model, cal = calibrate_member((i, str(folder), args.calibration_source))
+            reuse = Path(args.models) / f"model-{i}.toml" if args.models else None
+            if reuse is not None and reuse.is_file():
+                import tomllib
+
+                c = tomllib.loads(reuse.read_text())["calibration"]
+                model = str(reuse)
+                cal = {"validation": {"day_rmse_c": c["day_rmse_c"]}, "elapsed_s": c["solve_s"],
+                       "record_s": float("nan"), "reused": model}
+            else:
+                i, model, cal = calibrate_member((i, str(folder), args.calibration_source))
             done += 1
             calibrations[i] = {"model": model, **cal, **model_errors(i, model)}
             print(f"[{done}/{total}] building {i}: data in {cal['record_s']:.0f} s, calibrated in "
@@ -281,6 +292,8 @@ def main(argv=None) -> int:
             print(f"{'default':<10}" + "".join(f"{r[c]['total_cost_rs']:>{w - 8},.0f} / {r[c]['tdis_kh']:5.2f}"
                                                if c in r else f"{'-':>{w}}" for c in cols)
                   + "   (kolkata-summer's own plant: no wrong model to tell, not in the mean)")
+        if ref == best:
+            print("\n(no MPC column in this run: no ratio to the calibrated MPC)")
         print(f"\nbest learner on the mean: {best}, {ratio:.3f} x the {ref}'s total cost (aim <= {AIM_RATIO}: "
               f"{'meets' if ratio <= AIM_RATIO else 'misses'}); per building "
               + ", ".join(f"{i}: {r:.3f}" for i, r in per_building.items()))
