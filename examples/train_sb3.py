@@ -56,7 +56,8 @@ def train(algo: str = "td3", steps: int = 76_800, seed: int = 1, out: str | None
     callbacks = []
     if eval_every and out:
         callbacks.append(EvalCallback(eval_env, n_eval_episodes=1, eval_freq=eval_every, deterministic=True,
-                                      best_model_save_path=str(best_dir), verbose=0))
+                                      best_model_save_path=str(best_dir), log_path=str(best_dir),
+                                      verbose=0))  # log_path: else SB3 keeps no evaluation history
     t0, c0 = time.perf_counter(), time.process_time()
     model.learn(total_timesteps=steps, callback=callbacks or None, progress_bar=progress)
     wall_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
@@ -69,8 +70,8 @@ def train(algo: str = "td3", steps: int = 76_800, seed: int = 1, out: str | None
         if best is not None and best.exists():
             best.replace(path)
             summary["selected"] = "best on the validation days"
-            summary["validation_evaluations"] = callbacks[0].evaluations_results.tolist()
-            summary["validation_timesteps"] = callbacks[0].evaluations_timesteps.tolist()
+            summary["validation_evaluations"] = np.asarray(callbacks[0].evaluations_results).tolist()
+            summary["validation_timesteps"] = np.asarray(callbacks[0].evaluations_timesteps).tolist()
         else:
             model.save(str(path))
             summary["selected"] = "last"

@@ -77,8 +77,11 @@ def test_sb3_model_trained_on_the_env_is_scored_by_compare(tmp_path, summer, cap
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
     from train_sb3 import train
 
-    s = train("td3", steps=150, seed=0, out=str(tmp_path / "td3"), eval_every=0)
+    s = train("td3", steps=150, seed=0, out=str(tmp_path / "td3"), eval_every=100)
     path = tmp_path / "td3.zip"
+    # the model kept is the best on the validation days (one evaluation within 150 steps)
+    assert s["selected"] == "best on the validation days" and s["validation_timesteps"] == [100]
+    assert len(s["validation_evaluations"]) == 1
     assert s["model"] == str(path) and path.exists() and (tmp_path / "td3.zip.env.json").exists()
     assert get_controller(f"sb3={path}").name == "sb3"
     rc = main(["compare", "--controllers", f"rule,sb3={path}", "--days", "1", "--json"])
