@@ -33,6 +33,25 @@ def _buildings(args) -> list[str] | None:
     return parse_buildings(args.buildings) if args.buildings else None
 
 
+def _point_map(args, prefix: str):
+    """The point map of ``--{prefix}`` / ``--{prefix}-bacnet`` / ``--{prefix}-modbus`` (None if none is given)."""
+    from .pointmap import merge_pointmaps
+
+    maps = [(None, m) for m in getattr(args, prefix or "map") or []]
+    for proto in ("bacnet", "modbus"):
+        maps += [(proto, m) for m in getattr(args, f"{prefix}_{proto}".lstrip("_")) or []]
+    return merge_pointmaps(maps) if maps else None
+
+
+def _add_map_args(s, prefix: str, what: str) -> None:
+    dash = f"--{prefix}-" if prefix else "--"
+    s.add_argument(f"--{prefix or 'map'}", dest=prefix or "map", action="append", metavar="MAP",
+                   help=f"point map (TOML, examples/pointmap-default.toml) {what}; its devices name their protocols")
+    for proto in ("bacnet", "modbus"):
+        s.add_argument(f"{dash}{proto}", dest=f"{prefix}_{proto}".lstrip("_"), action="append", metavar="MAP",
+                       help=f"a point map whose devices are all {proto} (may be given with the other protocol's)")
+
+
 def cmd_twin(args) -> int:
     from .twin_node import TwinOptions, run_twin
 
@@ -42,6 +61,21 @@ def cmd_twin(args) -> int:
                        building_index=args.building_index, wait_for=[r for r in args.wait_for.split(",") if r],
                        start_timeout_s=args.start_timeout, summary=args.summary, trajectory=args.out)
     ids = _buildings(args)
+    pm = _point_map(args, "serve")
+    if pm is not None:  # the twin as the map's devices: no Zenoh session
+        from .twin_device import run_twin_device
+
+        if ids:
+            raise ValueError("--serve: the twin as a device is one building (drop --buildings)")
+        s = run_twin_device(opts, pm, site=args.site, building=args.building)
+        _print({k: s[k] for k in ("slots", "complete", "fallback_slots", "handshake_timeouts", "local_control",
+                                  "kpis")}, args.json)
+        if not args.json:
+            from twin.kpi import format_kpi_table
+
+            print(format_kpi_table(s["kpis"], f"cotwin twin --serve {pm.source}: {s['slots']} slots, "
+                                              f"{s['handshake_timeouts']} handshake timeouts"))
+        return 0
     out = run_twin(opts, site=args.site, building=args.building, buildings=ids, **zenoh_options(args))
     summaries = out if ids else {args.building: out}
     short = {b: {k: s[k] for k in ("site", "building", "scenario", "slots", "complete", "fallback_slots",
@@ -54,6 +88,27 @@ def cmd_twin(args) -> int:
         for b, s in summaries.items():
             print(format_kpi_table(s["kpis"], f"cotwin twin {b}: {s['slots']} slots, "
                                               f"{len(s['fallback_slots'])} on fallback"))
+    return 0
+
+
+def cmd_plant(args) -> int:
+    from .plant_adapter import AdapterOptions, run_plant
+
+    pm = _point_map(args, "")
+    if pm is None:
+        raise ValueError("cotwin plant: give a point map (--map, --bacnet or --modbus)")
+    opts = AdapterOptions(scenario=args.scenario, days=args.days, clock=args.clock, speed=args.speed,
+                          timeout_s=args.timeout, absent_wait_s=args.absent_wait, horizon=args.horizon_slots,
+                          forecast_error=args.forecast_error, fallback=args.fallback, poll_s=args.poll,
+                          sync_timeout_s=args.sync_timeout, wait_for=[r for r in args.wait_for.split(",") if r],
+                          start_timeout_s=args.start_timeout, summary=args.summary)
+    s = run_plant(opts, pm, site=args.site, building=args.building, **zenoh_options(args))
+    short = {k: s[k] for k in ("slots", "complete", "fallback_slots", "device_errors", "read_errors", "stale",
+                               "write_failures", "clipped", "timing_ms")}
+    _print(short, args.json, None if args.json else
+           f"cotwin plant: {s['slots']} slots of {s['total_slots']}, {len(s['fallback_slots'])} on fallback, "
+           f"{sum(s['device_errors'].values())} device errors, {sum(s['write_failures'].values())} write failures, "
+           f"stale {s['stale'] or 'none'}; overhead {s['timing_ms'].get('overhead_ms')} ms/slot (median)")
     return 0
 
 
@@ -260,9 +315,37 @@ def add_subcommands(sub, add_controller_args) -> None:
                                      "per building of a fleet twin)")
     s.add_argument("--out", help="write the trajectory (.csv or .parquet) here at the end")
     s.add_argument("--json", action="store_true")
+    _add_map_args(s, "serve", "to serve the twin's points from, as devices (no Zenoh then)")
     _buildings_arg(s)
     add_zenoh_args(s)
     s.set_defaults(func=cmd_twin)
+
+    s = sub.add_parser("plant", help="a building's BACnet/Modbus points in the twin's place on the Zenoh keys",
+                       description="The plant adapter: reads the point map's devices each slot, publishes forecast "
+                       "and measurement as the twin does, writes the controller's commands to the devices.")
+    _add_map_args(s, "", "of the building")
+    s.add_argument("--scenario", default="kolkata-summer",
+                   help="the site's scenario: weather, prices, comfort band and dates (not the building's parameters)")
+    s.add_argument("--days", type=int, default=1)
+    s.add_argument("--clock", choices=["realtime", "lockstep"], default="realtime",
+                   help="realtime (a building) or lockstep (the twin as a device: needs the map's sync points)")
+    s.add_argument("--speed", type=float, default=1.0, help="realtime clock: simulated seconds per wall second")
+    s.add_argument("--timeout", type=float, default=10.0, help="longest wait for a slot's command [s]")
+    s.add_argument("--absent-wait", type=float, default=0.2,
+                   help="wait for a command while the controller's liveliness is gone [s]")
+    s.add_argument("--fallback", choices=["thermostat", "relinquish"],
+                   help="no command in time: the twin's thermostat written to the devices, or give the points back "
+                        "to the devices' own control (default: the map's adapter.fallback)")
+    s.add_argument("--poll", type=float, default=60.0, help="realtime: meter polls within a slot, every [sim s]")
+    s.add_argument("--sync-timeout", type=float, default=30.0, help="lockstep: longest wait for the device's slot [s]")
+    s.add_argument("--horizon-slots", type=int, help="forecast horizon to publish [slots] (default: a day)")
+    s.add_argument("--forecast-error", choices=["none", "low", "medium", "high"])
+    s.add_argument("--wait-for", default="", help="roles to wait for before slot 0, e.g. controller,estimator")
+    s.add_argument("--start-timeout", type=float, default=60.0)
+    s.add_argument("--summary", help="write the summary JSON here at the end")
+    s.add_argument("--json", action="store_true")
+    add_zenoh_args(s)
+    s.set_defaults(func=cmd_plant)
 
     s = sub.add_parser("estimate", help="Kalman estimator as a Zenoh process")
     _scenario_arg(s, None)

@@ -20,7 +20,8 @@ A point map is a TOML file (``examples/pointmap-default.toml`` is the default bu
     (BACnet ``object = "analog-input:1"``, ``property``, ``priority``, ``cov``; Modbus ``register``,
     ``table``, ``type``, ``scale``, ``offset``, ``unit``, ``word_order``, ``byte_order``,
     ``relinquish_value``), ``units`` (the device's engineering units), ``range`` (in cotwin's units),
-    ``poll_s``, ``stale_after``, ``brick`` (a Brick class name, checked for its form only).
+    ``poll_s``, ``stale_after`` (default: the adapter's for zone and outdoor temperatures, 0 for the
+    others, whose values may rightly stay put), ``brick`` (a Brick class name, checked for its form only).
 
 The signals are the wire protocol's fields (:data:`SIGNALS`): readings of a measurement
 (``zone_temperature_c.<zone>``, ``outdoor_temperature_c``, ``soc``, ``dg_power_kw``, ...), meters of the
@@ -93,6 +94,7 @@ SIGNALS: dict[str, Signal] = {
     "meter.pv_available_kw": Signal("power", "read", (0.0, 1e5)),
     "meter.battery_kw": Signal("power", "read", (-1e5, 1e5)),
     "meter.dg_kw": Signal("power", "read", (0.0, 1e5), required=False),
+    "meter.outdoor_temperature_c": Signal("temperature", "read", _T, required=False),
     "meter.grid_import_kw": Signal("power", "read", (0.0, 1e5)),
     "meter.grid_export_kw": Signal("power", "read", (0.0, 1e5)),
     "meter.hvac_kw": Signal("power", "read", (0.0, 1e5)),
@@ -251,7 +253,8 @@ def _err(src: str, where: str, msg: str) -> PointMapError:
 def _unknown(src: str, where: str, got: dict, allowed: set) -> None:
     bad = sorted(set(got) - allowed)
     if bad:
-        raise _err(src, where, f"unknown key(s) {', '.join(repr(k) for k in bad)} (known: {', '.join(sorted(allowed))})")
+        raise _err(src, where, f"unknown key(s) {', '.join(repr(k) for k in bad)} "
+                               f"(known: {', '.join(sorted(allowed))})")
 
 
 def _num(src, where, key, v, *, lo=None, hi=None, integer=False, positive=False):
@@ -270,7 +273,8 @@ def _choice(src, where, key, v, choices):
 
 
 def _address(src, where, v) -> str:
-    if not isinstance(v, str) or not re.fullmatch(r"[A-Za-z0-9_.\-]+:\d{1,5}", v) or not 0 < int(v.rsplit(":", 1)[1]) < 65536:
+    ok = isinstance(v, str) and re.fullmatch(r"[A-Za-z0-9_.\-]+:\d{1,5}", v) is not None
+    if not ok or not 0 < int(v.rsplit(":", 1)[1]) < 65536:
         raise _err(src, where, f"address must be host:port (e.g. 127.0.0.1:5020), got {v!r}")
     return v
 
@@ -341,8 +345,9 @@ def _point(src: str, signal: str, t: dict, devices: dict, defaults: dict, densit
     poll = t.get("poll_s", defaults.get("poll_s"))
     if poll is not None:
         poll = _num(src, where, "poll_s", poll, positive=True)
-    stale = _num(src, where, "stale_after", t.get("stale_after", defaults.get("stale_after", spec.stale_after)),
-                 lo=0, hi=10_000, integer=True)
+    # the adapter's stale_after applies to the signals that watch for staleness; a point may set its own
+    default_stale = defaults.get("stale_after", spec.stale_after) if spec.stale_after else 0
+    stale = _num(src, where, "stale_after", t.get("stale_after", default_stale), lo=0, hi=10_000, integer=True)
     brick = t.get("brick")
     if brick is not None and (not isinstance(brick, str) or not _BRICK.match(brick)):
         raise _err(src, where, f"brick must name a Brick class like Zone_Air_Temperature_Sensor, got {brick!r}")

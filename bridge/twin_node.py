@@ -45,7 +45,8 @@ from .keys import parse_key
 from .messages import ConfigMsg, LastSlot, Measurement, Truth, encode, header_for, jsonable
 from .session import NodeBase
 
-__all__ = ["TwinOptions", "run_twin", "run_twins", "config_message", "scenario_from_config"]
+__all__ = ["TwinOptions", "run_twin", "run_twins", "config_message", "scenario_from_config", "CommandSlot",
+           "take_commands"]
 
 log = logging.getLogger("cotwin.twin")
 
@@ -125,7 +126,38 @@ class SharedForecaster:
         return self._last
 
 
-class _Twin:
+class CommandSlot:
+    """Waiting for one slot's command, as the twin does it (the plant adapter does it the same way): the
+    deadline of the wait and the taking of a command. Needs ``node``, ``opts.timeout_s``,
+    ``opts.absent_wait_s``, and per slot ``index``, ``t_pub`` and ``cmd`` (None until taken);
+    counts ``stale_commands``."""
+
+    def deadline(self, slot_end: float | None) -> float:
+        """When this slot's command is given up: after ``timeout_s``, at the end of a realtime slot, and
+        after ``absent_wait_s`` while the controller's token is gone."""
+        d = self.t_pub + self.opts.timeout_s
+        if slot_end is not None:
+            d = min(d, slot_end)
+        if not self.node.alive("controller"):
+            d = min(d, self.t_pub + self.opts.absent_wait_s)
+        return d
+
+    def offer(self, item) -> bool:
+        """A payload on this building's command key: taken if it is a valid command of the slot and the
+        first one (True); anything else is counted (rejected, or ignored as stale)."""
+        msg = self.node.decode(item, "command")
+        if msg is None:
+            return False
+        if msg.slot != self.index or self.cmd is not None:
+            self.stale_commands += 1
+            why = "replayed" if msg.slot == self.index else "stale" if msg.slot < self.index else "future"
+            self.node.counters.ignore("command", why, self.node.role, f"slot {msg.slot} while slot {self.index} runs")
+            return False
+        self.cmd, self.t_cmd = msg, item.t_wall
+        return True
+
+
+class _Twin(CommandSlot):
     """One building of a twin process: its plant, sensors, fallback and the messages it sends and takes.
     ``world`` (with ``scenario``): shared by a fleet's buildings; ``index``: the building's place in the fleet
     (added to ``opts.building_index`` for its sensor seed)."""
@@ -261,30 +293,6 @@ class _Twin:
         self.meas, self.t_pub = self.publish_slot(self.index, self.sim.observe(), self.fallback)
         self.cmd = self.t_cmd = None
 
-    def deadline(self, slot_end: float | None) -> float:
-        """When this slot's command is given up: after ``timeout_s``, at the end of a realtime slot, and
-        after ``absent_wait_s`` while the controller's token is gone."""
-        d = self.t_pub + self.opts.timeout_s
-        if slot_end is not None:
-            d = min(d, slot_end)
-        if not self.node.alive("controller"):
-            d = min(d, self.t_pub + self.opts.absent_wait_s)
-        return d
-
-    def offer(self, item) -> bool:
-        """A payload on this building's command key: taken if it is a valid command of the slot and the
-        first one (True); anything else is counted (rejected, or ignored as stale)."""
-        msg = self.node.decode(item, "command")
-        if msg is None:
-            return False
-        if msg.slot != self.index or self.cmd is not None:
-            self.stale_commands += 1
-            why = "replayed" if msg.slot == self.index else "stale" if msg.slot < self.index else "future"
-            self.node.counters.ignore("command", why, self.node.role, f"slot {msg.slot} while slot {self.index} runs")
-            return False
-        self.cmd, self.t_cmd = msg, item.t_wall
-        return True
-
     def setpoints(self):
         """The slot's setpoints -- the command's, or (none in time) the local fallback's -- and the extra
         columns of its trajectory row."""
@@ -381,7 +389,7 @@ def run_twins(twins: list[_Twin], inbox, stop, opts: TwinOptions) -> list[dict]:
         for t in twins:
             t.begin_slot()
         slot_end = t_start + (sim.index + 1) * period if period else None
-        _take_commands(by_building, inbox, stop, slot_end)
+        take_commands(by_building, inbox, stop, slot_end)
         steps = [t.setpoints() for t in twins]
         step_many([t.sim for t in twins], [sp for sp, _ in steps], [extra for _, extra in steps])
         for t in twins:
@@ -417,7 +425,7 @@ def _route(by_building: dict[str, _Twin], item):
     return t if t is not None else next(iter(by_building.values()))
 
 
-def _take_commands(by_building: dict[str, _Twin], inbox, stop, slot_end: float | None) -> None:
+def take_commands(by_building: dict[str, _Twin], inbox, stop, slot_end: float | None) -> None:
     """Take the slot's commands until every building has one or is past its deadline. The deadlines are
     checked again when one passes and when the inbox wakes without a message (a token came or went)."""
     waiting = dict(by_building)

@@ -265,7 +265,7 @@ class ModbusServer(DeviceServer):
             raise ValueError("modbus server: each point name once")
         self.refuse_writes: set[str] = set()
         self.silent = False
-        self._servers: list = []
+        self._servers: dict[str, object] = {}
         self._written: set[str] = set()
         self.writes = 0
         # registers per (address, unit, table): sized to the highest register used
@@ -286,12 +286,17 @@ class ModbusServer(DeviceServer):
         return [p.name for p in self.points.values() if p.address == address and (p.unit or 1) == unit
                 and p.table == table and p.register < start + count and start < p.register + register_count(p)]
 
-    async def start(self) -> None:
+    @property
+    def addresses(self) -> list[str]:
+        return sorted({k[0] for k in self._size})
+
+    async def start(self, address: str | None = None) -> None:
+        """Serve every address (or only ``address``: a device that restarts, with its registers cleared)."""
         from pymodbus.constants import ExcCodes
         from pymodbus.server import ModbusTcpServer
         from pymodbus.simulator import DataType, SimData, SimDevice
 
-        addresses = sorted({k[0] for k in self._size})
+        addresses = [address] if address is not None else self.addresses
         for address in addresses:
             devices = []
             for unit in sorted({k[1] for k in self._size if k[0] == address}):
@@ -319,14 +324,15 @@ class ModbusServer(DeviceServer):
             srv = ModbusTcpServer(devices, address=(host, port))
             try:
                 await srv.serve_forever(background=True)
-            except RuntimeError as e:
+            except (RuntimeError, OSError) as e:
                 await self.stop()
                 raise OSError(f"modbus server: cannot listen on {address}: {e}") from None
             for unit in sorted({k[1] for k in self._size if k[0] == address}):
                 blocks = srv.context.devices[unit].block  # the runtime's register lists (c, d, h, i)
                 for table, key in (("coil", "c"), ("discrete", "d"), ("holding", "h"), ("input", "i")):
                     self._store[(address, unit, table)] = blocks[key][2]
-            self._servers.append(srv)
+            self._servers[address] = srv
+            self._written -= {p.name for p in self.points.values() if p.address == address}
         log.info("modbus server: %d point(s) on %s", len(self.points), ", ".join(addresses))
 
     def set_value(self, name: str, value: float) -> None:
@@ -357,8 +363,9 @@ class ModbusServer(DeviceServer):
         """Treat a command point as never written again (the twin's local control takes it back)."""
         self._written.discard(name)
 
-    async def stop(self) -> None:
-        for srv in self._servers:
-            await srv.shutdown()
-        self._servers.clear()
-        self._written.clear()
+    async def stop(self, address: str | None = None) -> None:
+        """Stop serving (every address, or only ``address``)."""
+        for a in [address] if address is not None else list(self._servers):
+            srv = self._servers.pop(a, None)
+            if srv is not None:
+                await srv.shutdown()
