@@ -25,9 +25,10 @@ and the next measurement says ``fallback: true``. On exit every command point is
 A point that fails (timeout, refusal, lost link) is counted by signal and reason (``device_errors``); a
 reading outside its range is refused (``out_of_range``); a reading unchanged over ``stale_after`` slots is
 stale (``stale``, the reading is dropped until it changes); a command write that fails is counted
-(``write_failures``), a command outside its point's range clipped (``clipped``). Missing zone temperatures
-and SOC go out as null (the estimator predicts through them); other missing readings hold their last value,
-and are counted.
+(``write_failures``), a command outside its point's range clipped (``clipped``). Missing zone temperatures,
+SOC and meters go out as null (the estimator predicts through them); the readings a measurement cannot
+leave null (outdoor temperature, generator power, the applied airflows) hold their last value, counted
+(``held_readings``).
 """
 
 from __future__ import annotations
@@ -599,11 +600,11 @@ def run_plant(opts: AdapterOptions, pm: PointMap, *, site: str, building: str = 
             out = asyncio.run(_run(plant, node.inbox, node.stop))
         finally:
             _drain({building: plant}, node.inbox)
-            summary = {"site": site, "building": building, "scenario": plant.scenario.name, "clock": opts.clock,
+            summary = {**plant.diagnostics(),
+                       "site": site, "building": building, "scenario": plant.scenario.name, "clock": opts.clock,
                        "slots": len(plant.timing["overhead_ms"]), "total_slots": plant.total,
                        "fallback_slots": plant.fallback_slots, "published": plant.published,
                        "counters": node.counters.as_dict(), "point_map": pm.source,
-                       **plant.diagnostics(),
                        "timing_samples_ms": {k: list(v) for k, v in plant.timing.items()}}
             node.extra_diagnostics.update(plant.diagnostics())
             node.publish_diagnostics(plant.header(min(getattr(plant, "index", 0), plant.total)), done=True)

@@ -31,12 +31,16 @@ def _walk(tree: dict, prefix: str = ""):
 
 def modbus_doc(doc: dict | None = None) -> dict:
     """The default map with the BMS moved to Modbus (every point keeps its units; the BACnet objects become
-    float32 registers, binary ones discrete inputs) and every device on a free loopback port."""
+    float32 registers, binary ones discrete inputs), the handshake on a device of its own (a fault on the
+    inverter or the genset then leaves the lockstep pace alone) and every device on a free loopback port."""
     doc = copy.deepcopy(doc or default_map_doc())
-    for d in doc["devices"].values():
-        d["address"] = f"127.0.0.1:{free_port()}"
+    doc["devices"]["sync"] = {"protocol": "modbus", "address": "127.0.0.1:1", "unit": 9}
+    for t in doc["points"]["sync"].values():
+        t["device"] = "sync"
     bms = doc["devices"]["bms"]
     doc["devices"]["bms"] = {"protocol": "modbus", "address": bms["address"], "unit": 3}
+    for d in doc["devices"].values():
+        d["address"] = f"127.0.0.1:{free_port()}"
     reg = {"input": 0, "holding": 0, "discrete": 0}
     for _, t in _walk(doc["points"]):
         if t["device"] != "bms":

@@ -28,7 +28,8 @@ from .base import DevicePoint, DeviceServer, PointError, Transport
 __all__ = ["ModbusTransport", "ModbusServer", "encode_registers", "decode_registers", "register_count"]
 
 log = logging.getLogger("cotwin.modbus")
-logging.getLogger("pymodbus").setLevel(logging.ERROR)
+# pymodbus logs each failed request with a dump of its recent frames; the failure comes back as a PointError
+logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
 
 _FMT = {"int16": ">h", "uint16": ">H", "int32": ">i", "uint32": ">I", "float32": ">f"}
 _INT_RANGE = {"int16": (-2**15, 2**15 - 1), "uint16": (0, 2**16 - 1), "int32": (-2**31, 2**31 - 1),
@@ -255,7 +256,7 @@ class ModbusServer(DeviceServer):
     """The points as Modbus TCP devices: one TCP server per address, one device per unit id, four tables each.
 
     Fault injection (tests, and a site engineer's dry run): ``refuse_writes`` holds names of points whose
-    writes are answered with exception code 4 (device failure); ``silent = True`` makes every request go
+    writes are answered with exception code 4 (device failure); ``silent`` holds addresses whose requests go
     unanswered (a device that hangs).
     """
 
@@ -264,7 +265,7 @@ class ModbusServer(DeviceServer):
         if len(self.points) != len(points):
             raise ValueError("modbus server: each point name once")
         self.refuse_writes: set[str] = set()
-        self.silent = False
+        self.silent: set[str] = set()
         self._servers: dict[str, object] = {}
         self._written: set[str] = set()
         self.writes = 0
@@ -309,8 +310,8 @@ class ModbusServer(DeviceServer):
                         blocks.append([SimData(0, count=n, values=0, datatype=DataType.REGISTERS)])
 
                 async def action(fc, start_address, address_, count, registers, values, _a=address, _u=unit):
-                    if self.silent:
-                        await asyncio.sleep(3600)
+                    while _a in self.silent:  # a hung device: no answer while it is silent
+                        await asyncio.sleep(0.05)
                     if values is not None and fc in (5, 6, 15, 16):
                         names = self._by_register(_a, _u, fc, address_, count)
                         if any(n in self.refuse_writes for n in names):
