@@ -39,6 +39,7 @@ the point and the value.
 
 from __future__ import annotations
 
+import collections
 import math
 import re
 import tomllib
@@ -48,7 +49,7 @@ from pathlib import Path
 from .devices.base import DevicePoint
 
 __all__ = ["PointMapError", "Signal", "SIGNALS", "UNITS", "MapPoint", "Device", "PointMap", "load_pointmap",
-           "parse_pointmap", "merge_pointmaps", "FALLBACKS", "BACNET_OBJECT_TYPES"]
+           "parse_pointmap", "merge_pointmaps", "FALLBACKS", "BACNET_OBJECT_TYPES", "modbus_variant", "map_document"]
 
 FALLBACKS = ("thermostat", "relinquish")
 PROTOCOLS = ("bacnet", "modbus")
@@ -539,3 +540,55 @@ def merge_pointmaps(maps: list[tuple[str | None, str | Path]]) -> PointMap:
         node[parts[-1]] = t
     merged["points"] = tree
     return parse_pointmap(merged, " + ".join(p for p, _ in docs))
+
+
+def map_document(path: str | Path) -> dict:
+    """A point map file as its TOML document (for :func:`modbus_variant`; :func:`load_pointmap` validates)."""
+    return tomllib.loads(Path(path).read_text())
+
+
+def _walk_points(tree: dict, prefix: str = ""):
+    for k, v in tree.items():
+        name = f"{prefix}.{k}" if prefix else k
+        if "device" in v:
+            yield name, v
+        else:
+            yield from _walk_points(v, name)
+
+
+def modbus_variant(doc: dict, port, host: str = "127.0.0.1") -> dict:
+    """A map document with every device moved to Modbus TCP on ``host`` (``port()`` gives each device's
+    port): the twin as a device and the adapter can then be tried on a machine without BACnet. Each point
+    keeps its units and range; a BACnet object becomes a float32 register (outputs in the holding table,
+    the rest in the input table), a binary one a discrete input; the handshake points get a device of their
+    own (so that a fault on another device leaves the lockstep pace alone)."""
+    import copy
+
+    doc = copy.deepcopy(doc)
+    devices = doc.setdefault("devices", {})
+    points = doc.setdefault("points", {})
+    if "sync" in points:
+        devices["sync"] = {"protocol": "modbus", "address": "", "unit": 9}
+        for t in points["sync"].values():
+            t["device"] = "sync"
+    moved = {did for did, d in devices.items() if d.get("protocol") == "bacnet"}
+    for did in moved:
+        devices[did] = {"protocol": "modbus", "address": "", "unit": 3}
+    for d in devices.values():
+        d["address"] = f"{host}:{port()}"
+    reg: dict[tuple, int] = collections.defaultdict(int)
+    for _, t in _walk_points(points):
+        if t["device"] not in moved:
+            continue
+        otype = t.pop("object").split(":")[0]
+        for k in ("cov", "priority", "property"):
+            t.pop(k, None)
+        if otype.startswith("binary"):
+            table = "coil" if otype == "binary-output" else "discrete"
+            t.update(table=table, register=reg[(t["device"], table)])
+            reg[(t["device"], table)] += 1
+        else:
+            table = "holding" if otype == "analog-output" else "input"
+            t.update(table=table, register=reg[(t["device"], table)], type="float32")
+            reg[(t["device"], table)] += 2
+    return doc

@@ -4,12 +4,10 @@ free loopback ports, and a twin as a device run in a thread of its own (its own 
 from __future__ import annotations
 
 import asyncio
-import copy
 import threading
-import tomllib
 from pathlib import Path
 
-from bridge.pointmap import PointMap, parse_pointmap
+from bridge.pointmap import PointMap, map_document, modbus_variant, parse_pointmap
 from bridge.session import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -17,46 +15,13 @@ DEFAULT_MAP = ROOT / "examples" / "pointmap-default.toml"
 
 
 def default_map_doc() -> dict:
-    return tomllib.loads(DEFAULT_MAP.read_text())
-
-
-def _walk(tree: dict, prefix: str = ""):
-    for k, v in tree.items():
-        name = f"{prefix}.{k}" if prefix else k
-        if "device" in v:
-            yield name, v
-        else:
-            yield from _walk(v, name)
+    return map_document(DEFAULT_MAP)
 
 
 def modbus_doc(doc: dict | None = None) -> dict:
-    """The default map with the BMS moved to Modbus (every point keeps its units; the BACnet objects become
-    float32 registers, binary ones discrete inputs), the handshake on a device of its own (a fault on the
-    inverter or the genset then leaves the lockstep pace alone) and every device on a free loopback port."""
-    doc = copy.deepcopy(doc or default_map_doc())
-    doc["devices"]["sync"] = {"protocol": "modbus", "address": "127.0.0.1:1", "unit": 9}
-    for t in doc["points"]["sync"].values():
-        t["device"] = "sync"
-    bms = doc["devices"]["bms"]
-    doc["devices"]["bms"] = {"protocol": "modbus", "address": bms["address"], "unit": 3}
-    for d in doc["devices"].values():
-        d["address"] = f"127.0.0.1:{free_port()}"
-    reg = {"input": 0, "holding": 0, "discrete": 0}
-    for _, t in _walk(doc["points"]):
-        if t["device"] != "bms":
-            continue
-        otype = t.pop("object").split(":")[0]
-        t.pop("cov", None)
-        t.pop("priority", None)
-        if otype.startswith("binary"):
-            t["table"] = "discrete"
-            t["register"] = reg["discrete"]
-            reg["discrete"] += 1
-        else:
-            table = "holding" if otype == "analog-output" else "input"
-            t.update(table=table, register=reg[table], type="float32")
-            reg[table] += 2
-    return doc
+    """The default map on Modbus alone (:func:`bridge.pointmap.modbus_variant`), every device on a free
+    loopback port, the handshake on a device of its own."""
+    return modbus_variant(doc or default_map_doc(), free_port)
 
 
 def modbus_map(doc: dict | None = None) -> PointMap:

@@ -112,3 +112,44 @@ def test_a_server_on_a_busy_port_says_which():
             await s1.stop()
 
     asyncio.run(main())
+
+
+def test_point_io_converts_checks_ranges_clips_and_relinquishes():
+    """The adapter's point layer on the default map's Modbus devices (inverter, genset): a reading outside
+    its range is refused and counted, a command outside its range clipped and counted, relinquishing
+    writes the map's relinquish values."""
+    from hil_helpers import modbus_map
+
+    from bridge.plant_adapter import PointIO, make_servers, make_transports
+
+    pm = modbus_map()
+
+    async def main():
+        srv = make_servers(pm)["modbus"]
+        await srv.start()
+        io = PointIO(pm, make_transports(pm))
+        await io.open()
+        try:
+            soc, dg = pm.points["soc"], pm.points["dg_power_kw"]
+            srv.set_value("soc", 5432)                     # 54.32 % in 0.01 % steps
+            srv.set_value("dg_power_kw", 1234)             # 12.34 kW in 10 W steps
+            got = await io.read_raw([soc, dg])
+            assert got == {"soc": pytest.approx(0.5432), "dg_power_kw": pytest.approx(12.34)}
+            srv.set_value("dg_power_kw", 3100)             # 31 kW: beyond the map's range [0, 30]
+            got = await io.read_raw([dg])
+            assert got == {"dg_power_kw": None} and io.out_of_range == {"dg_power_kw": 1}
+            assert await io.write("command.battery_kw", -7.25)
+            assert srv.value("command.battery_kw") == -7250.0            # int32 in W
+            assert await io.write("command.battery_kw", 40.0)            # beyond [-15, 15] kW: clipped
+            assert srv.value("command.battery_kw") == 15000.0 and io.clipped == {"command.battery_kw": 1}
+            assert await io.write("command.flow_kg_s.z2", 0.3)           # L/s at 1.2 kg/m3
+            assert srv.value("command.flow_kg_s.z2") == pytest.approx(250.0)
+            await io.write("command.dg_kw", 20.0)
+            assert await io.relinquish_all() == 0
+            assert srv.value("command.battery_kw") == 0.0 and srv.value("command.dg_kw") == 0.0
+            assert srv.value("command.flow_kg_s.z2") == pytest.approx(250.0)   # no relinquish value: untouched
+        finally:
+            await io.close()
+            await srv.stop()
+
+    asyncio.run(main())
