@@ -77,7 +77,7 @@ def make_transports(pm: PointMap) -> dict[str, Transport]:
 
             out[proto] = ModbusTransport(addrs)
         else:
-            out[proto] = _bacnet("BACnetTransport")()
+            out[proto] = _bacnet("BACnetTransport")(pm.bacnet_local)
     return out
 
 
@@ -91,7 +91,10 @@ def make_servers(pm: PointMap) -> dict[str, DeviceServer]:
 
             out[proto] = ModbusServer(pts)
         else:
-            out[proto] = _bacnet("BACnetServer")(pts)
+            from .pointmap import BACNET_UNITS
+
+            analog = [p for p in pm.points.values() if p.protocol == proto and "analog" in p.point.object_type]
+            out[proto] = _bacnet("BACnetServer")(pts, units={p.signal: BACNET_UNITS[p.units] for p in analog})
     return out
 
 
@@ -553,16 +556,6 @@ async def _wait_sync(plant: _Plant, sync_in: MapPoint, index: int, stop) -> int 
     return None
 
 
-def _config(plant: _Plant):
-    """The adapter's config answer: the site's scenario without the building's parameters (the real building
-    has none to give; the estimator and the controller take theirs from --scenario or --model)."""
-    import msgspec
-
-    # TODO(hil): config_message(..., with_building=False) once main has it
-    cfg = config_message(plant.scenario, plant.header(0), plant.dates, plant.horizon, plant.opts.clock)
-    return msgspec.structs.replace(cfg, tables={})
-
-
 def run_plant(opts: AdapterOptions, pm: PointMap, *, site: str, building: str = "b1", listen=(), connect=(),
               mode: str | None = "peer", zenoh_file: str | None = None, secure: str | None = None,
               transports: dict[str, Transport] | None = None, stop=None) -> dict:
@@ -583,7 +576,9 @@ def run_plant(opts: AdapterOptions, pm: PointMap, *, site: str, building: str = 
         keys = node.keys
         node.subscribe(keys.command)
         node.declare(keys.forecast, keys.measurement, keys.diagnostics(node.role))
-        cfg = encode(_config(plant))
+        # a real building has no parameters to give: the estimator and controller take --scenario or --model
+        cfg = encode(config_message(plant.scenario, plant.header(0), plant.dates, plant.horizon, opts.clock,
+                                    with_building=False))
 
         def answer(query):
             try:

@@ -10,7 +10,8 @@ A point map is a TOML file (``examples/pointmap-default.toml`` is the default bu
     the twin's: a local thermostat on the measured temperatures, battery held, generator off unless
     islanded, written to the devices; ``relinquish``: give every command point back to the devices' own
     control); ``timeout_s``: a device request's timeout; ``stale_after``: a reading unchanged over this many
-    slots is stale (0: never; per point too); ``priority``: the BACnet priority commands are written at.
+    slots is stale (0: never; per point too); ``priority``: the BACnet priority commands are written at;
+    ``bacnet_local``: the adapter's own BACnet/IP address (default ``127.0.0.1:0``: any free port).
 ``[devices.<id>]``
     ``protocol`` (``bacnet`` or ``modbus``), ``address`` (``host:port``); BACnet ``device_instance``;
     Modbus ``unit``, ``word_order``, ``byte_order`` (defaults of its points).
@@ -43,7 +44,7 @@ import collections
 import math
 import re
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from .devices.base import DevicePoint
@@ -120,6 +121,12 @@ UNITS: dict[str, dict[str, tuple[float, float]]] = {
     "count": {"slot": (1.0, 0.0)},
 }
 _VOLUME_FLOWS = ("L/s", "m3/s", "m3/h", "cfm")
+#: a map's units as BACnet engineering units (what the twin as a BACnet device says its objects measure)
+BACNET_UNITS = {"degC": "degrees-celsius", "degF": "degrees-fahrenheit", "K": "degrees-kelvin", "kW": "kilowatts",
+                "W": "watts", "MW": "megawatts", "fraction": "no-units", "%": "percent", "kg/s": "kilograms-per-second",
+                "L/s": "liters-per-second", "m3/s": "cubic-meters-per-second", "m3/h": "cubic-meters-per-hour",
+                "cfm": "cubic-feet-per-minute", "kg/kg": "no-units", "g/kg": "grams-of-water-per-kilogram-dry-air",
+                "bool": "no-units", "slot": "no-units"}
 _COTWIN_UNIT = {"temperature": "degC", "power": "kW", "fraction": "fraction", "flow": "kg/s", "humidity": "kg/kg",
                 "binary": "bool", "count": "slot"}
 
@@ -129,7 +136,7 @@ _POINT_KEYS = {"device", "units", "range", "poll_s", "stale_after", "brick", "de
                "register", "table", "type", "scale", "offset", "unit", "word_order", "byte_order", "relinquish_value"}
 _BACNET_ONLY = {"object", "property", "priority", "cov"}
 _MODBUS_ONLY = {"register", "table", "type", "scale", "offset", "unit", "word_order", "byte_order", "relinquish_value"}
-_ADAPTER_KEYS = {"fallback", "timeout_s", "stale_after", "priority", "poll_s"}
+_ADAPTER_KEYS = {"fallback", "timeout_s", "stale_after", "priority", "poll_s", "bacnet_local"}
 _BUILDING_KEYS = {"zones", "air_density_kg_m3", "name"}
 _TOP_KEYS = {"building", "adapter", "devices", "points"}
 
@@ -211,7 +218,8 @@ class PointMap:
     air_density_kg_m3: float = 1.2
     source: str = ""
     name: str = ""
-    extra: dict = field(default_factory=dict)
+    bacnet_local: str = "127.0.0.1:0"
+    """The adapter's own BACnet/IP address (port 0: any free one; on one host, not the devices' port)."""
 
     def reads(self) -> list[MapPoint]:
         return [p for p in self.points.values() if p.spec.direction == "read"]
@@ -440,6 +448,9 @@ def parse_pointmap(data: dict, source: str = "<map>") -> PointMap:
     fallback = _choice(src, "adapter", "fallback", ad.get("fallback", "thermostat"), FALLBACKS)
     timeout = _num(src, "adapter", "timeout_s", ad.get("timeout_s", 1.0), positive=True)
     defaults = {k: ad[k] for k in ("stale_after", "priority", "poll_s") if k in ad}
+    local = ad.get("bacnet_local", "127.0.0.1:0")
+    if not (isinstance(local, str) and re.fullmatch(r"[0-9.]+:\d{1,5}", local)):
+        raise _err(src, "adapter", f"bacnet_local must be ip:port (port 0: any), got {local!r}")
     devs = data.get("devices", {})
     if not isinstance(devs, dict) or not devs:
         raise _err(src, "devices", "at least one [devices.<id>] table is needed")
@@ -480,7 +491,7 @@ def parse_pointmap(data: dict, source: str = "<map>") -> PointMap:
                                                f"({', '.join(str(x) for x in k[1:])})")
             seen[k] = s
     return PointMap(tuple(zones), points, devices, fallback, float(timeout), float(density), src,
-                    str(bld.get("name", "")))
+                    str(bld.get("name", "")), local)
 
 
 def load_pointmap(path: str | Path) -> PointMap:

@@ -16,7 +16,8 @@ Clocks:
   After setting a slot's values, the twin sets ``sync.twin_slot`` to the slot index (last, so that a
   client that sees it reads the slot's values); it steps when a client has written the same index to
   ``sync.command_slot`` (after its commands), or after ``timeout_s`` (counted: ``handshake_timeouts``), with
-  whatever the command points then hold. After the last slot it posts the closing values (slot index =
+  whatever the command points then hold (the first slot waits up to ``start_timeout_s`` for a client to
+  come). After the last slot it posts the closing values (slot index =
   the number of slots) and waits for their acknowledgement the same way, then stops serving.
 - **realtime**: slot k lasts ``slot_s / speed`` seconds; the twin steps at the end of it with whatever the
   command points hold.
@@ -105,8 +106,7 @@ class DeviceTwin:
                 return True
             await asyncio.sleep(0.0005)
         self.handshake_timeouts += 1
-        log.warning("twin device: slot %d: no handshake within %.1f s; stepping with the points as they are", index,
-                    self.opts.timeout_s)
+        log.warning("twin device: slot %d: no handshake in time; stepping with the points as they are", index)
         return False
 
     def setpoints(self, meas) -> tuple[Setpoints, bool]:
@@ -150,8 +150,9 @@ class DeviceTwin:
                 meas = t.measurement(index, sim.observe(), t.fallback)
                 t.meas = meas
                 self.post(meas, index)
-                if period is None:
-                    await self.wait_ack(index, time.perf_counter() + opts.timeout_s)
+                if period is None:  # the first slot waits for a client to come (up to start_timeout_s)
+                    wait = opts.start_timeout_s if index == 0 else opts.timeout_s
+                    await self.wait_ack(index, time.perf_counter() + wait)
                 else:
                     await asyncio.sleep(max(t_start + (index + 1) * period - time.perf_counter(), 0.0))
                 sp, local = self.setpoints(meas)
