@@ -15,7 +15,8 @@ Clocks:
   a slot are the means of the polls made during it (every ``poll_s``);
 - **lockstep** (the twin as a device, :mod:`bridge.twin_device`): the handshake points ``sync.twin_slot``
   (the device says which slot its values are of) and ``sync.command_slot`` (the adapter says it has
-  written that slot's commands) pace both sides; the meters are the device's own slot means.
+  written that slot's commands) pace both sides; the meters are the device's own slot means. Every point
+  is polled then (a COV notification of the slot's value could arrive after the handshake).
 
 No valid command in time (or the controller's token gone): the map's ``adapter.fallback`` -- ``thermostat``
 (the twin's own fallback, :meth:`controllers.base.Controller.safe_setpoints`, on the measured temperatures,
@@ -35,6 +36,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import dataclasses
 import logging
 import math
 import time
@@ -564,6 +566,9 @@ def run_plant(opts: AdapterOptions, pm: PointMap, *, site: str, building: str = 
     import json
     from pathlib import Path
 
+    if opts.clock == "lockstep":  # a COV notification may land after the handshake: poll every point
+        pm = dataclasses.replace(pm, points={s: dataclasses.replace(p, point=dataclasses.replace(p.point, cov=False))
+                                             for s, p in pm.points.items()})
     node = NodeBase("twin", site, building, list(listen), list(connect), mode, zenoh_file=zenoh_file, secure=secure)
     io = PointIO(pm, transports or make_transports(pm))
     plant = _Plant(opts, node, pm, io)

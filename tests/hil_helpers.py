@@ -57,3 +57,13 @@ class DeviceThread:
         if self.error is not None:
             raise self.error
         return self.summary
+
+
+def bacnet_doc(ip: str) -> dict:
+    """The default map as shipped (the BMS on BACnet/IP, here at ``ip``:47808, a loopback address of the test's
+    own), the inverter and the genset on Modbus at free loopback ports."""
+    doc = default_map_doc()
+    doc["devices"]["bms"]["address"] = f"{ip}:47808"
+    for k in ("inverter", "genset"):
+        doc["devices"][k]["address"] = f"127.0.0.1:{free_port()}"
+    return doc

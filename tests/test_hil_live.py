@@ -15,7 +15,7 @@ import threading
 
 import numpy as np
 import pytest
-from hil_helpers import DeviceThread, modbus_doc
+from hil_helpers import DeviceThread, bacnet_doc, modbus_doc
 from live_helpers import Watch, end, spawn
 
 from bridge.plant_adapter import AdapterOptions, run_plant
@@ -90,6 +90,21 @@ def test_a_lockstep_day_through_modbus_gives_the_plain_runs_kpis(controller, sim
     # the commands were given back at the end: the inverter and genset to their relinquish value (0)
     assert d["final_commands"]["command.battery_kw"] == 0.0 and d["final_commands"]["command.dg_kw"] == 0.0
     assert s["relinquished"] == 1
+
+
+def test_a_lockstep_day_through_bacnet_and_modbus_gives_the_plain_runs_kpis(controller, simulated):
+    """The shipped default map: zones, airflows and meters on a BACnet/IP BMS (COV on the temperatures),
+    the inverter and the genset on Modbus."""
+    s, d, _ = run_loop(bacnet_doc("127.0.0.51"), controller)
+    assert s["complete"] and s["slots"] == 48 and s["fallback_slots"] == [] and d["handshake_timeouts"] == 0
+    assert d["local_control"] == {} and s["device_errors"] == {} and s["write_failures"] == {} and s["stale"] == {}
+    # BACnet REALs are float32 (degF and L/s on the BMS): the same bound as the Modbus run
+    assert _excess(d["kpis"], simulated) == {}
+    assert abs(d["kpis"]["tdis_kh"] - simulated["tdis_kh"]) < 1e-5
+    # given back at the end: the BMS's airflow objects relinquished (every priority null), the Modbus
+    # devices at their relinquish value
+    assert all(d["final_commands"][f"command.flow_kg_s.z{i}"] is None for i in range(1, 8))
+    assert d["final_commands"]["command.battery_kw"] == 0.0
 
 
 def test_a_device_that_stops_answering_is_counted_and_read_again(controller):
