@@ -6,7 +6,8 @@ sessions (multicast off, explicit endpoints), a real rule controller process.
   to them to 1e-12);
 - faults, each with its outcome: a device that stops answering (timeouts), a reading that stops updating
   (stale), a write the device refuses, a device restart; the controller's loss (the fallback, written to
-  the devices or relinquished to the twin's local control), and the command points given back at the end.
+  the devices or relinquished to the twin's local control), and the command points given back at the end;
+- the adapter in secure mode (the plant's certificate, mutual TLS) with a secure controller.
 """
 
 from __future__ import annotations
@@ -253,3 +254,28 @@ def test_the_adapter_refuses_a_map_whose_zones_are_not_the_scenarios():
     with pytest.raises(ValueError, match=r"building.zones \['a', .*are not the zones of scenario 'kolkata-summer'"):
         run_plant(AdapterOptions(scenario=SCENARIO), pm, site="kolkata", stop=StopFlag())
 
+
+
+def test_the_adapter_runs_in_secure_mode_with_the_plants_certificate(tmp_path):
+    """The adapter's Zenoh side is the twin's session code: with --secure it holds the plant's certificate
+    (mutual TLS, the site's ACL) and a --secure controller commands every slot."""
+    from bridge.security import make_certs
+
+    site = tmp_path / "site"
+    make_certs("kolkata", ["b1"], site)
+    ep_c, ep_a = loopback_endpoint(protocol="tls"), loopback_endpoint(protocol="tls")
+    ctl = spawn("control", "--scenario", SCENARIO, "--controller", "rule", "--source", "measurement",
+                "--secure", str(site), "--listen", ep_c, log=tmp_path / "controller.log")
+    pm = parse_pointmap(modbus_doc(), "test-map")
+    th = DeviceThread(DeviceTwin(TwinOptions(scenario=SCENARIO, sensor_noise=False), pm)).start()
+    try:
+        with pytest.raises(ValueError, match=r"secure mode: endpoint 'tcp/.*' \(listen\) is not TLS"):
+            run_plant(AdapterOptions(scenario=SCENARIO, clock="lockstep"), pm, site="kolkata",
+                      listen=[loopback_endpoint()], secure=str(site), stop=StopFlag())
+        s = run_plant(AdapterOptions(scenario=SCENARIO, clock="lockstep", wait_for=["controller"], linger_s=0.2), pm,
+                      site="kolkata", listen=[ep_a], connect=[ep_c], secure=str(site), stop=StopFlag())
+    finally:
+        end(ctl)
+    d = th.join()
+    assert s["complete"] and s["fallback_slots"] == [] and s["counters"]["received"]["command"] == 48
+    assert d["handshake_timeouts"] == 0 and s["counters"]["rejected"] == {}
