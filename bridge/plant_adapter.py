@@ -529,7 +529,7 @@ async def _run(plant: _Plant, inbox, stop) -> dict:
                 while not stop:
                     vals = await io.read_raw(meters)
                     for s, v in vals.items():
-                        plant.means[s.removeprefix("meter.")].append(v)
+                        plant.means[s].append(v)
                     left = nxt - time.perf_counter()
                     if left <= 0:
                         break

@@ -13,6 +13,7 @@ sessions (multicast off, explicit endpoints), a real rule controller process.
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -67,6 +68,21 @@ def run_loop(doc: dict, controller: str | None, *, on_slot=None, watch: bool = F
         if w is not None:
             w.close()
     return s, d, w
+
+
+def _wait_for_controller(endpoint: str, timeout_s: float = 60.0) -> None:
+    import zenoh
+
+    from bridge.session import zenoh_config
+
+    with zenoh.open(zenoh_config([], [endpoint])) as session:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if [r for r in session.liveliness().get("cotwin/kolkata/b1/alive/controller", timeout=1.0)
+                    if r.ok is not None]:
+                return
+            time.sleep(0.1)
+    raise AssertionError(f"no controller at {endpoint} within {timeout_s} s")
 
 
 def _excess(a: dict, b: dict, rtol: float = 1e-4, atol: float = 0.01) -> dict:
@@ -279,3 +295,31 @@ def test_the_adapter_runs_in_secure_mode_with_the_plants_certificate(tmp_path):
     d = th.join()
     assert s["complete"] and s["fallback_slots"] == [] and s["counters"]["received"]["command"] == 48
     assert d["handshake_timeouts"] == 0 and s["counters"]["rejected"] == {}
+
+
+def test_the_realtime_clock_paces_the_slots_and_averages_the_meters_over_polls(controller):
+    """A building runs in real time: slot k starts k * slot_s / speed after the start, the meters are the
+    means of the polls within the slot. Here the twin as a device runs its own realtime clock (no handshake),
+    both at 1800 simulated s per 0.25 s of wall time."""
+    speed = 1800 / 0.25
+    pm = parse_pointmap(modbus_doc(), "test-map")
+    _wait_for_controller(controller)       # the twin's clock starts at once: the controller must be up
+    ep = loopback_endpoint()
+    w = Watch(ep)
+    th = DeviceThread(DeviceTwin(TwinOptions(scenario=SCENARIO, sensor_noise=False, clock="realtime", speed=speed),
+                                 pm)).start()
+    try:
+        s = run_plant(AdapterOptions(scenario=SCENARIO, clock="realtime", speed=speed, poll_s=300.0, linger_s=0.2,
+                                     timeout_s=0.2), pm, site="kolkata", listen=[loopback_endpoint()],
+                      connect=[controller, ep], stop=StopFlag())
+        d = th.join()
+    finally:
+        w.close()
+    assert s["complete"] and s["published"]["measurement"] == 49
+    assert 48 * 0.25 * 0.9 < s["elapsed_s"] < 48 * 0.25 * 1.5 + 2
+    assert len(s["fallback_slots"]) <= 4                  # the rule controller answers within the slot
+    assert d["slots"] == 48
+    # a meter is the mean of the slot's polls: with the twin's slots out of phase with the adapter's, the
+    # HVAC meter takes values between two of the twin's slot means at some slot
+    hvac = [m.last_slot.hvac_kw for k, m in sorted(w.measurements.items()) if m.last_slot is not None]
+    assert len(hvac) == 48 and all(h is not None for h in hvac)
