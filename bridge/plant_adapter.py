@@ -65,7 +65,7 @@ log = logging.getLogger("cotwin.plant")
 
 #: meter signals (``meter.<LastSlot field>``) besides the per-zone airflow
 MEASUREMENT_METERS = ("pv_available_kw", "battery_kw", "dg_kw", "grid_import_kw", "grid_export_kw", "hvac_kw",
-                      "non_hvac_kw", "outdoor_temperature_c")
+                      "non_hvac_kw", "outdoor_temperature_c", "dg_fuel_l")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -403,7 +403,7 @@ class _Plant(CommandSlot):
                 meters["outdoor_temperature_c"] = self._mean("outdoor_temperature_c")
             last = LastSlot(flow_kg_s=flows, fallback=self.fallback, price_rs_per_kwh=prev["price"],
                             sell_price_rs_per_kwh=prev["sell"], comfort_lower_c=prev["lo"], comfort_upper_c=prev["hi"],
-                            **meters)
+                            **meters, **self.money(meters, prev))
         return Measurement(**self.header(index), **extra, zone_temperature_c=temps,
                            outdoor_temperature_c=self._hold("outdoor_temperature_c", vals.get("outdoor_temperature_c"),
                                                             ctx["outdoor"]),
@@ -411,6 +411,23 @@ class _Plant(CommandSlot):
                            price_rs_per_kwh=ctx["price"], sell_price_rs_per_kwh=ctx["sell"], grid_available=grid,
                            comfort_lower_c=ctx["lo"], comfort_upper_c=ctx["hi"], occupied=ctx["occupied"],
                            fallback=self.fallback, final=index >= self.total, last_slot=last)
+
+    def money(self, meters: dict, prev: dict) -> dict:
+        """The slot's import cost, export revenue, fuel cost and their sum from the meters and the site's
+        tariff (as the twin computes them); a part without its meter is left out, and then the sum."""
+        h = self.slot_s / 3600.0
+        out = {}
+        if meters.get("grid_import_kw") is not None:
+            out["import_cost_rs"] = meters["grid_import_kw"] * h * prev["price"]
+        if meters.get("grid_export_kw") is not None:
+            out["export_revenue_rs"] = meters["grid_export_kw"] * h * prev["sell"]
+        if meters.get("dg_fuel_l") is not None:
+            out["fuel_cost_rs"] = meters["dg_fuel_l"] * self.scenario.params.diesel.fuel_price_rs_per_l
+        elif meters.get("dg_kw") == 0.0:
+            out["fuel_cost_rs"] = 0.0
+        if len(out) == 3:
+            out["cost_rs"] = out["import_cost_rs"] - out["export_revenue_rs"] + out["fuel_cost_rs"]
+        return out
 
     def _mean(self, signal: str) -> float | None:
         xs = [x for x in self.means.get(signal, []) if x is not None]

@@ -97,6 +97,7 @@ SIGNALS: dict[str, Signal] = {
     "meter.battery_kw": Signal("power", "read", (-1e5, 1e5)),
     "meter.dg_kw": Signal("power", "read", (0.0, 1e5), required=False),
     "meter.outdoor_temperature_c": Signal("temperature", "read", _T, required=False),
+    "meter.dg_fuel_l": Signal("fuel", "read", (0.0, 1e4), required=False),
     "meter.grid_import_kw": Signal("power", "read", (0.0, 1e5)),
     "meter.grid_export_kw": Signal("power", "read", (0.0, 1e5)),
     "meter.hvac_kw": Signal("power", "read", (0.0, 1e5)),
@@ -119,6 +120,7 @@ UNITS: dict[str, dict[str, tuple[float, float]]] = {
     "humidity": {"kg/kg": (1.0, 0.0), "g/kg": (1e-3, 0.0)},
     "binary": {"bool": (1.0, 0.0)},
     "count": {"slot": (1.0, 0.0)},
+    "fuel": {"L": (1.0, 0.0), "m3": (1e3, 0.0)},
 }
 _VOLUME_FLOWS = ("L/s", "m3/s", "m3/h", "cfm")
 #: a map's units as BACnet engineering units (what the twin as a BACnet device says its objects measure)
@@ -126,9 +128,9 @@ BACNET_UNITS = {"degC": "degrees-celsius", "degF": "degrees-fahrenheit", "K": "d
                 "W": "watts", "MW": "megawatts", "fraction": "no-units", "%": "percent", "kg/s": "kilograms-per-second",
                 "L/s": "liters-per-second", "m3/s": "cubic-meters-per-second", "m3/h": "cubic-meters-per-hour",
                 "cfm": "cubic-feet-per-minute", "kg/kg": "no-units", "g/kg": "grams-of-water-per-kilogram-dry-air",
-                "bool": "no-units", "slot": "no-units"}
+                "bool": "no-units", "slot": "no-units", "L": "liters", "m3": "cubic-meters"}
 _COTWIN_UNIT = {"temperature": "degC", "power": "kW", "fraction": "fraction", "flow": "kg/s", "humidity": "kg/kg",
-                "binary": "bool", "count": "slot"}
+                "binary": "bool", "count": "slot", "fuel": "L"}
 
 _DEVICE_KEYS = {"protocol", "address", "device_instance", "unit", "word_order", "byte_order"}
 _POINT_KEYS = {"device", "units", "range", "poll_s", "stale_after", "brick", "description",

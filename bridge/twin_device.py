@@ -32,6 +32,7 @@ import asyncio
 import json
 import logging
 import math
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -77,6 +78,8 @@ class DeviceTwin:
         self.local_control: dict[str, int] = {}
         """Slots each command signal ran on the twin's local control (no client held the point)."""
         self.handshake_ms: list[float] = []
+        self.serving = threading.Event()
+        """Set once every server listens."""
 
     # -- points in cotwin's units
     def set_point(self, signal: str, value: float) -> None:
@@ -137,6 +140,7 @@ class DeviceTwin:
             await s.start()
         if "sync.twin_slot" in self.pm.points:
             self.set_point("sync.twin_slot", -1.0)
+        self.serving.set()
         period = sim.params.slot_s / opts.speed if opts.clock == "realtime" else None
         t_start = time.perf_counter()
         t.t_start_epoch = time.time()
@@ -183,7 +187,6 @@ class DeviceTwin:
 def run_twin_device(opts: TwinOptions, pm: PointMap, *, site: str, building: str = "b1") -> dict:
     """``cotwin twin --serve MAP``: run the twin as its map's devices until the end (or SIGINT/SIGTERM)."""
     import signal
-    import threading
 
     dev = DeviceTwin(opts, pm, site=site, building=building)
     stop = threading.Event()

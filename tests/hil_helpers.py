@@ -45,7 +45,11 @@ class DeviceThread:
             self.error = e
 
     def start(self) -> DeviceThread:
+        """Start it, and wait until its devices listen."""
         self.thread.start()
+        while not self.dev.serving.wait(0.05):
+            if not self.thread.is_alive():
+                raise AssertionError(f"the twin device did not start: {self.error!r}")
         return self
 
     def join(self, timeout: float = 120.0) -> dict:

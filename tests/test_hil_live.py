@@ -92,7 +92,7 @@ def _excess(a: dict, b: dict, rtol: float = 1e-4, atol: float = 0.01) -> dict:
 
 # ---------------------------------------------------------------------------------------------
 def test_a_lockstep_day_through_modbus_gives_the_plain_runs_kpis(controller, simulated):
-    s, d, _ = run_loop(modbus_doc(), controller)
+    s, d, w = run_loop(modbus_doc(), controller, watch=True)
     assert s["complete"] and s["slots"] == 48 and s["fallback_slots"] == [] and d["fallback_slots"] == []
     assert d["handshake_timeouts"] == 0 and d["local_control"] == {}
     assert s["device_errors"] == {} and s["write_failures"] == {} and s["stale"] == {} and s["clipped"] == {}
@@ -104,6 +104,9 @@ def test_a_lockstep_day_through_modbus_gives_the_plain_runs_kpis(controller, sim
     assert _excess(d["kpis"], simulated) == {}
     assert abs(d["kpis"]["tdis_kh"] - simulated["tdis_kh"]) < 1e-5
     assert d["kpis"] != simulated                 # (it did go through the quantisation)
+    # the adapter's slot costs (metered import and export at the site's tariff) add up to the twin's own cost
+    costs = [m.last_slot.cost_rs for m in w.measurements.values() if m.last_slot is not None]
+    assert len(costs) == 48 and sum(costs) == pytest.approx(d["kpis"]["cost_rs"], rel=1e-5)
     # the commands were given back at the end: the inverter and genset to their relinquish value (0)
     assert d["final_commands"]["command.battery_kw"] == 0.0 and d["final_commands"]["command.dg_kw"] == 0.0
     assert s["relinquished"] == 1
