@@ -12,7 +12,8 @@ building's parameters (a real building has none to give), and publishes no ``tru
 Clocks:
 
 - **realtime** (a building): slot k starts at ``k * slot_s / speed`` seconds after the start; the meters of
-  a slot are the means of the polls made during it (every ``poll_s``);
+  a slot are the means of the polls made during it (each meter every ``poll_s`` of its point, else of
+  the options; simulated seconds);
 - **lockstep** (the twin as a device, :mod:`bridge.twin_device`): the handshake points ``sync.twin_slot``
   (the device says which slot its values are of) and ``sync.command_slot`` (the adapter says it has
   written that slot's commands) pace both sides; the meters are the device's own slot means. Every point
@@ -540,17 +541,21 @@ async def _run(plant: _Plant, inbox, stop) -> dict:
             plant.timing["overhead_ms"].append((t_read - t0 + t_pubd - t_read + t_w1 - t_w0) * 1e3)
             plant.pending_diagnostics = plant.header(index)
             index += 1
-            if not lockstep:  # poll the meters through the rest of the slot
+            if not lockstep:  # poll the meters through the rest of the slot, each at its point's poll_s
                 nxt = t_start + index * period
-                step = opts.poll_s / opts.speed
+                due = {p.signal: time.perf_counter() for p in meters}
                 while not stop:
-                    vals = await io.read_raw(meters)
-                    for s, v in vals.items():
-                        plant.means[s].append(v)
-                    left = nxt - time.perf_counter()
-                    if left <= 0:
+                    now = time.perf_counter()
+                    ready = [p for p in meters if due[p.signal] <= now]
+                    if ready:
+                        vals = await io.read_raw(ready)
+                        for p in ready:
+                            plant.means[p.signal].append(vals[p.signal])
+                            due[p.signal] = now + (p.poll_s or opts.poll_s) / opts.speed
+                    wake = min(min(due.values()), nxt) if due else nxt
+                    if nxt - time.perf_counter() <= 0:
                         break
-                    await _to_thread_wait(stop, min(step, left))
+                    await _to_thread_wait(stop, wake - time.perf_counter())
     finally:
         if not plant.closed_out:  # stopped, or failed, before the closing measurement: give the devices back
             await io.relinquish_all()
