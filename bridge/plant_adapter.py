@@ -178,8 +178,10 @@ class PointIO:
         if n <= 5 or n & (n - 1) == 0:
             log.warning("plant: %s (%d device errors so far)", e, n)
 
-    async def read_raw(self, points: list[MapPoint], timeout_s: float | None = None) -> dict[str, float | None]:
-        """Read ``points`` (all protocols at once); cotwin-unit values, None for a failed or out-of-range one."""
+    async def read_raw(self, points: list[MapPoint], timeout_s: float | None = None, count: bool = True
+                       ) -> dict[str, float | None]:
+        """Read ``points`` (all protocols at once); cotwin-unit values, None for a failed or out-of-range one
+        (counted unless ``count`` is False: waiting for a device to come up before the first slot)."""
         timeout = timeout_s or self.pm.timeout_s
         by = collections.defaultdict(list)
         for p in points:
@@ -193,7 +195,8 @@ class PointIO:
         for p in points:
             v = got.get(p.signal, PointError(p.signal, "unknown", "the transport returned nothing for it"))
             if isinstance(v, PointError):
-                self._fail(v)
+                if count:
+                    self._fail(v)
                 out[p.signal] = None
                 continue
             x = p.to_cotwin(v)
@@ -568,9 +571,12 @@ async def _wait_sync(plant: _Plant, sync_in: MapPoint, index: int, stop) -> int 
     ``sync_timeout_s``, counted, or when stopping)."""
     deadline = time.perf_counter() + plant.opts.sync_timeout_s
     while not stop:
-        v = (await plant.io.read_raw([sync_in], 0.5))[sync_in.signal]
+        # before the first slot a device that is not up yet is waited for, not counted as failing
+        v = (await plant.io.read_raw([sync_in], 0.5, count=plant.first is not None))[sync_in.signal]
         if v is not None and v >= index:
             return int(round(v))
+        if v is None:
+            await asyncio.sleep(0.05)
         if time.perf_counter() > deadline:
             plant.sync_timeouts += 1
             log.warning("plant: the device has not reached slot %d in %.0f s (it says %s)", index,
