@@ -154,6 +154,7 @@ class PointIO:
         self.write_failures: collections.Counter = collections.Counter()
         self.clipped: collections.Counter = collections.Counter()
         self.relinquished = 0
+        self.unit_checks: dict[str, str] = {}
         self.last_error: str = ""
         self._prev: dict[str, float] = {}
         self._same: collections.Counter = collections.Counter()
@@ -162,6 +163,33 @@ class PointIO:
     async def open(self) -> None:
         for t in self.transports.values():
             await t.open()
+        self.unit_checks = await self.check_units()
+
+    async def check_units(self) -> dict[str, str]:
+        """BACnet: each analog object's own engineering units against the map's (a site's commissioning error
+        -- a BMS in degF where the map says degC -- is refused before any slot, naming the point and both
+        units). A device that cannot say (no answer, ``no-units``) is let through, and logged. Returns what
+        each checked point said."""
+        from .pointmap import BACNET_UNITS
+
+        t = self.transports.get("bacnet")
+        pts = [p for p in self.pm.points.values() if p.protocol == "bacnet" and "analog" in p.point.object_type]
+        if t is None or not pts or not hasattr(t, "read_units"):
+            return {}
+        got = await t.read_units([p.point for p in pts], self.pm.timeout_s)
+        said, wrong = {}, []
+        for p in pts:
+            v = got[p.signal]
+            if isinstance(v, PointError) or v == "no-units":
+                log.warning("plant: %s: the device does not say its units (%s); trusting the map's %s", p.signal,
+                            v, p.units)
+                continue
+            said[p.signal] = v
+            if v != BACNET_UNITS[p.units]:
+                wrong.append(f"{p.signal} is in {v} on the device, the map says {p.units} ({BACNET_UNITS[p.units]})")
+        if wrong:
+            raise ValueError(f"point map {self.pm.source}: units differ from the devices': " + "; ".join(wrong))
+        return said
 
     async def close(self) -> None:
         for t in self.transports.values():
@@ -277,7 +305,8 @@ class PointIO:
         return {"device_errors": dict(self.device_errors), "read_errors": dict(self.errors_by_signal),
                 "out_of_range": dict(self.out_of_range), "stale": dict(self.stale), "stale_now": sorted(self.stale_now),
                 "write_failures": dict(self.write_failures), "clipped": dict(self.clipped),
-                "relinquished": self.relinquished, "last_device_error": self.last_error}
+                "relinquished": self.relinquished, "units_checked": len(self.unit_checks),
+                "last_device_error": self.last_error}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -467,7 +496,11 @@ async def _run(plant: _Plant, inbox, stop) -> dict:
     if lockstep and not pm.lockstep_capable:
         raise ValueError(f"point map {pm.source}: the lockstep clock needs sync.twin_slot and sync.command_slot "
                          "(the twin as a device); a building runs with --clock realtime")
-    await io.open()
+    try:
+        await io.open()
+    except BaseException:
+        await io.close()
+        raise
     sync_in, sync_out = pm.points.get("sync.twin_slot"), pm.points.get("sync.command_slot")
     meters = [p for p in pm.reads() if p.signal.startswith("meter.") or p.signal == "outdoor_temperature_c"]
     t_start = time.perf_counter()

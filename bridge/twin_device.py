@@ -99,10 +99,11 @@ class DeviceTwin:
         if "sync.twin_slot" in self.pm.points:
             self.set_point("sync.twin_slot", float(index))
 
-    async def wait_ack(self, index: int, until: float) -> bool:
-        """Lockstep: wait until a client wrote ``index`` to the command-slot point (True) or ``until``."""
+    async def wait_ack(self, index: int, until: float, stop=None) -> bool:
+        """Lockstep: wait until a client wrote ``index`` to the command-slot point (True), ``until``, or
+        ``stop``."""
         t0 = time.perf_counter()
-        while time.perf_counter() < until:
+        while time.perf_counter() < until and not (stop is not None and stop.is_set()):
             v = self.commanded("sync.command_slot")
             if v is not None and round(v) >= index:
                 self.handshake_ms.append((time.perf_counter() - t0) * 1e3)
@@ -156,7 +157,7 @@ class DeviceTwin:
                 self.post(meas, index)
                 if period is None:  # the first slot waits for a client to come (up to start_timeout_s)
                     wait = opts.start_timeout_s if index == 0 else opts.timeout_s
-                    await self.wait_ack(index, time.perf_counter() + wait)
+                    await self.wait_ack(index, time.perf_counter() + wait, stop)
                 else:
                     await asyncio.sleep(max(t_start + (index + 1) * period - time.perf_counter(), 0.0))
                 sp, local = self.setpoints(meas)
@@ -171,7 +172,7 @@ class DeviceTwin:
                     await self.on_slot(sim.index, self)
                 self.post(t.measurement(sim.index, None, t.fallback), sim.index)
                 if period is None:
-                    await self.wait_ack(sim.index, time.perf_counter() + opts.timeout_s)
+                    await self.wait_ack(sim.index, time.perf_counter() + opts.timeout_s, stop)
             self.final_commands = {s: self.commanded(s) for s in
                                    [p.signal for p in self.pm.writes() if not p.signal.startswith("sync.")]}
         finally:

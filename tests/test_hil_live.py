@@ -326,3 +326,22 @@ def test_the_realtime_clock_paces_the_slots_and_averages_the_meters_over_polls(c
     # HVAC meter takes values between two of the twin's slot means at some slot
     hvac = [m.last_slot.hvac_kw for k, m in sorted(w.measurements.items()) if m.last_slot is not None]
     assert len(hvac) == 48 and all(h is not None for h in hvac)
+
+
+def test_the_adapter_refuses_a_map_whose_units_are_not_the_bms_objects():
+    """A BMS that reads zone 3 in degC where the map says degF: refused before any slot, naming the point and
+    both units (the twin as the BMS announces each object's engineering units from its own map)."""
+    doc = bacnet_doc("127.0.0.52")
+    served = parse_pointmap(doc, "served")
+    doc["points"]["zone_temperature_c"]["z3"]["units"] = "degC"
+    wrong = parse_pointmap(doc, "site.toml")
+    th = DeviceThread(DeviceTwin(TwinOptions(scenario=SCENARIO, sensor_noise=False, start_timeout_s=5.0), served)
+                      ).start()
+    try:
+        with pytest.raises(ValueError, match=r"site.toml: units differ from the devices': zone_temperature_c\.z3 is "
+                                             r"in degrees-fahrenheit on the device, the map says degC"):
+            run_plant(AdapterOptions(scenario=SCENARIO, clock="lockstep"), wrong, site="kolkata",
+                      listen=[loopback_endpoint()], stop=StopFlag())
+    finally:
+        th.stop.set()
+        th.thread.join(30)
