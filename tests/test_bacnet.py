@@ -231,6 +231,7 @@ def test_timeout_against_addresses_without_device_does_not_hold_up_the_others():
     live = points("127.0.0.36:47936")
     dead = [replace(p, name=p.name + "_dead", address="127.0.0.37:47937") for p in live]
     dead2 = [replace(p, name=p.name + "_dead2", address="127.0.0.37:47938") for p in live]
+    dead3 = [replace(p, name=p.name + "_dead3", address="127.0.0.37:47939") for p in live]
 
     async def body():
         server = BACnetServer(live, units=UNITS, initial=INITIAL)
@@ -238,16 +239,16 @@ def test_timeout_against_addresses_without_device_does_not_hold_up_the_others():
         try:
             async with BACnetTransport() as tr:
                 t0 = time.perf_counter()
-                got = await tr.read(dead + live + dead2, 0.3)
+                got = await tr.read(dead + live + dead2 + dead3, 0.5)
                 elapsed = time.perf_counter() - t0
-                assert 0.28 <= elapsed < 0.5, elapsed  # devices in parallel: one timeout, not two
-                for p in dead + dead2:
+                assert 0.48 <= elapsed < 1.0, elapsed  # devices in parallel: one timeout, not three
+                for p in dead + dead2 + dead3:
                     assert got[p.name].reason == "timeout", got[p.name]
                 np.testing.assert_allclose(got["battery_soc"], 62.5)
                 with pytest.raises(PointError) as err:
                     await tr.write(dead[4], 0.5, 0.2)
                 assert err.value.reason == "timeout"
-                assert tr.counters["timeouts"] == 3
+                assert tr.counters["timeouts"] == 4
                 assert not tr._app.asap.clientTransactions  # the abandoned transactions were dropped
         finally:
             await server.stop()

@@ -560,8 +560,8 @@ class _Subscription:
         self.on_value = None  # callback(point name, t) set by the transport
 
     async def put(self, property_value: Any) -> None:
-        if property_value.propertyIdentifier != _PRESENT_VALUE or not self.active:
-            return
+        if property_value.propertyIdentifier != _PRESENT_VALUE or not (self.active or self.pending):
+            return  # a late notification of a subscription given up
         cls = _VENDOR.get_object_class(self.monitored_object_identifier[0])
         try:
             self.value = _decode(property_value.value.cast_out(cls.get_property_type("presentValue")))
@@ -972,8 +972,13 @@ class BACnetTransport(Transport):
         return None if t is None else time.monotonic() - t
 
     def subscribed(self, name: str) -> bool:
-        """Whether the point has an active COV subscription (its reads are served from notifications)."""
-        return any(d.subs.get(name) is not None and d.subs[name].active for d in self._devices.values())
+        """Whether the point's reads are served from COV notifications: its subscription is acknowledged and
+        has not been lost since, and a notification arrived."""
+        for d in self._devices.values():
+            sub = d.subs.get(name)
+            if sub is not None and sub.active and sub.value is not None:
+                return True
+        return False
 
     def _new_subscription(self, p: DevicePoint, dev: _Device) -> _Subscription:
         app = self._require_app()
@@ -1005,7 +1010,6 @@ class BACnetTransport(Transport):
         )
         self.counters["subscribe"] += 1
         was_active = sub.active
-        sub.active = True  # accept the notification that follows the acknowledgement
         try:
             await self._request(req, timeout_s)
         except (TimeoutError, ErrorRejectAbortNack, OSError) as exc:
@@ -1022,6 +1026,7 @@ class BACnetTransport(Transport):
             return False
         finally:
             sub.pending = False
+        sub.active = True
         sub.t_subscribed = time.monotonic()
         if not was_active:
             log.info("COV point %s subscribed at %s (lifetime %g s)", sub.point.name, dev.address, self.cov_lifetime_s)
