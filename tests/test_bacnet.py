@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from bridge.devices.bacnet import BACnetServer, BACnetTransport
-from bridge.devices.base import DevicePoint, PointError
+from bridge.devices.base import DevicePoint, PointError, Transport
 
 
 def run(coro, limit_s: float = 20.0):
@@ -168,6 +168,80 @@ def test_priority_array_write_and_relinquish():
                     server.commanded("zone1_temperature")
                 with pytest.raises(ValueError, match="finite"):
                     await tr.write(flow_hi, float("nan"), 1.0)
+        finally:
+            await server.stop()
+
+    run(body())
+
+
+def test_write_many_one_request_per_device_each_point_its_outcome():
+    a = by_name(points("127.0.0.49:47949", device=301))
+    b = by_name([replace(p, name="b_" + p.name, address="127.0.0.50:47949", device_instance=302) for p in a.values()])
+    dead = replace(a["zone1_airflow"], name="dead_airflow", address="127.0.0.51:47949")
+
+    async def body():
+        server = BACnetServer([*a.values(), *b.values()], initial=INITIAL)
+        await server.start()
+        try:
+            async with BACnetTransport() as tr:
+                cmds = [
+                    (a["zone1_airflow"], 0.5),
+                    (a["generator_enable"], 1.0),
+                    (a["battery_power"], -2.5),
+                    (b["b_zone1_airflow"], 0.75),
+                    (b["b_battery_power"], 1.5),
+                ]
+                assert await tr.write_many(cmds, 1.0) == {p.name: None for p, _ in cmds}
+                assert tr.counters["wpm"] == 2 and tr.counters["write"] == 0  # one request per device
+                assert [server.commanded(p.name) for p, _ in cmds] == [0.5, 1.0, -2.5, 0.75, 1.5]
+                assert server.priority_array("battery_power")[7] == -2.5  # at the point's priority
+                # a refused point in the middle: before it done, it refused, after it written one by one
+                ro = replace(a["battery_soc"], writable=True, priority=8)
+                ghost = replace(a["zone1_airflow"], name="ghost", object_instance=99)
+                res = await tr.write_many(
+                    [
+                        (a["zone1_airflow"], 0.25),
+                        (ro, 50.0),
+                        (a["battery_power"], 3.0),
+                        (ghost, 1.0),
+                        (a["generator_enable"], 0.0),
+                    ],
+                    1.0,
+                )
+                assert res["zone1_airflow"] is None and res["battery_power"] is None
+                assert res["generator_enable"] is None
+                assert res["battery_soc"].reason == "refused" and "write-access-denied" in res["battery_soc"].detail
+                assert res["ghost"].reason == "unknown"
+                assert server.commanded("zone1_airflow") == 0.25 and server.commanded("battery_power") == 3.0
+                assert server.commanded("generator_enable") == 0.0 and server.value("battery_soc") == 62.5
+                # relinquish many (None), a dead device on the side
+                res = await tr.write_many([(a["zone1_airflow"], None), (a["battery_power"], None), (dead, 0.5)], 0.3)
+                assert res["zone1_airflow"] is None and res["battery_power"] is None
+                assert res["dead_airflow"].reason == "timeout"
+                assert server.commanded("zone1_airflow") is None and server.commanded("battery_power") is None
+                # the contract's default (concurrent writes) gives the same outcome
+                res = await Transport.write_many(tr, [(a["zone1_airflow"], 0.125), (ro, 1.0)], 1.0)
+                assert res["zone1_airflow"] is None and res["battery_soc"].reason == "refused"
+                assert server.commanded("zone1_airflow") == 0.125
+        finally:
+            await server.stop()
+
+    run(body())
+
+
+def test_write_many_falls_back_to_write_property():
+    pts = by_name(points("127.0.0.52:47952"))
+
+    async def body():
+        server = BACnetServer(list(pts.values()), initial=INITIAL, wpm=False)
+        await server.start()
+        try:
+            async with BACnetTransport() as tr:
+                for v in (0.5, 0.625):
+                    res = await tr.write_many([(pts["zone1_airflow"], v), (pts["battery_power"], 2 * v)], 1.0)
+                    assert res == {"zone1_airflow": None, "battery_power": None}
+                    assert server.commanded("zone1_airflow") == v and server.commanded("battery_power") == 2 * v
+                assert tr.counters["wpm_fallbacks"] == 1 and tr.counters["wpm"] == 1 and tr.counters["write"] == 4
         finally:
             await server.stop()
 

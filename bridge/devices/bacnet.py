@@ -62,6 +62,8 @@ from bacpypes3.apdu import (
     RejectPDU,
     RejectReason,
     SubscribeCOVRequest,
+    WritePropertyMultipleError,
+    WritePropertyMultipleRequest,
     WritePropertyRequest,
 )
 from bacpypes3.app import Application
@@ -72,7 +74,9 @@ from bacpypes3.basetypes import (
     ObjectType,
     PropertyIdentifier,
     PropertyReference,
+    PropertyValue,
     ReadAccessSpecification,
+    WriteAccessSpecification,
 )
 from bacpypes3.comm import bind
 from bacpypes3.constructeddata import SequenceOf
@@ -267,6 +271,18 @@ class _App(NormalApplication):
         self.nsap.bind(self.normal, address=local_address)
         self.add_object(device_object)
 
+    async def do_WritePropertyMultipleRequest(self, apdu: Any) -> None:
+        """bacpypes3 raises its WritePropertyMultipleError past the application's handlers (it is no
+        ExecutionError), so that the client would get no answer at all: answer it here."""
+        try:
+            await super().do_WritePropertyMultipleRequest(apdu)
+        except WritePropertyMultipleError as err:
+            await self.response(
+                WritePropertyMultipleError(
+                    errorType=err.errorType, firstFailedWriteAttempt=err.firstFailedWriteAttempt, context=apdu
+                )
+            )
+
 
 async def _open_app(device: DeviceObject, address: IPv4Address, what: str) -> NormalApplication:
     """A bacpypes3 application bound to ``address``, ready to send (its datagram endpoint is up)."""
@@ -330,6 +346,8 @@ class BACnetServer(DeviceServer):
         Prefix of the device objects' names.
     rpm
         Serve ReadPropertyMultiple (False mimics the small controllers that answer ReadProperty only).
+    wpm
+        Serve WritePropertyMultiple (False: WriteProperty only).
     """
 
     def __init__(
@@ -341,6 +359,7 @@ class BACnetServer(DeviceServer):
         cov_increment: dict[str, float] | None = None,
         name: str = "cotwin",
         rpm: bool = True,
+        wpm: bool = True,
     ):
         units, initial, cov_increment = dict(units or {}), dict(initial or {}), dict(cov_increment or {})
         names = {p.name for p in points}
@@ -392,7 +411,7 @@ class BACnetServer(DeviceServer):
                 if j > i and inst == inst2:
                     log.warning("BACnet devices at %s and %s share device instance %d", key, key2, inst)
         self._units, self._initial, self._cov_increment = units, initial, cov_increment
-        self._name, self._rpm = name, rpm
+        self._name, self._rpm, self._wpm = name, rpm, wpm
         self._apps: dict[str, NormalApplication] = {}
         self._served: dict[str, _Served] = {}
 
@@ -441,6 +460,8 @@ class BACnetServer(DeviceServer):
                 app = await _open_app(device, addr, f"BACnet device {inst}")
                 if not self._rpm:
                     app.do_ReadPropertyMultipleRequest = None  # the app rejects: unrecognized-service
+                if not self._wpm:
+                    app.do_WritePropertyMultipleRequest = None
                 self._apps[key] = app
                 for p in self._objects[key]:
                     obj = self._make_object(p)
@@ -578,6 +599,7 @@ class _Subscription:
 class _Device:
     address: IPv4Address
     rpm: bool = True
+    wpm: bool = True
     last_ok: float = -math.inf  # monotonic time of the last answer [s]
     down: bool = False  # the last request got no answer
     subs: dict[str, _Subscription] = field(default_factory=dict)
@@ -641,8 +663,8 @@ class BACnetTransport(Transport):
         self._renewer: asyncio.Task | None = None
         self._next_proc_id = 1
         self.counters: dict[str, int] = defaultdict(int)
-        """Requests and outcomes: ``rpm``, ``rp``, ``write``, ``subscribe``, ``cov_notifications``,
-        ``timeouts``, ``rpm_fallbacks``, ``subscribe_failed``."""
+        """Requests and outcomes: ``rpm``, ``rp``, ``wpm``, ``write``, ``subscribe``, ``cov_notifications``,
+        ``timeouts``, ``rpm_fallbacks``, ``wpm_fallbacks``, ``subscribe_failed``."""
 
     # ---------------------------------------------------------------- lifecycle
 
@@ -962,6 +984,100 @@ class BACnetTransport(Transport):
             raise PointError(point.name, "timeout", f"no answer from {addr} within {timeout_s:g} s") from None
         except (ErrorRejectAbortNack, OSError) as exc:
             raise _classify(point.name, exc, addr) from None
+
+    async def write_many(
+        self, commands: list[tuple[DevicePoint, float | None]], timeout_s: float
+    ) -> dict[str, PointError | None]:
+        """Write (value None: relinquish) several command points: one WritePropertyMultiple per device, the
+        devices concurrently. Each point maps to None (done) or its PointError. A device processes a
+        WritePropertyMultiple in order and stops at its first failure: the points before it are done, the
+        failed one gets its error, the ones after it are written one by one. A device that rejects the
+        service is written with WriteProperty (concurrently) from then on. ValueError (naming the point)
+        for a value that is not finite."""
+        self._require_app()
+        if not timeout_s > 0:
+            raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
+        out: dict[str, PointError | None] = {}
+        groups: dict[str, list[tuple[DevicePoint, Any]]] = defaultdict(list)
+        for p, v in commands:
+            self._device(p)
+            if v is None and p.priority is None:
+                out[p.name] = None  # no slot to give back
+                continue
+            groups[p.address].append((p, Null(()) if v is None else _encode(p, v)))
+        for res in await asyncio.gather(
+            *(self._write_device(self._devices[a], pv, timeout_s) for a, pv in groups.items())
+        ):
+            out.update(res)
+        return {p.name: out[p.name] for p, _ in commands}
+
+    async def _write_device(
+        self, dev: _Device, pvs: list[tuple[DevicePoint, Any]], timeout_s: float
+    ) -> dict[str, PointError | None]:
+        async def single(p: DevicePoint, v: Any, t: float) -> PointError | None:
+            try:
+                await self._write(p, v, t)
+            except PointError as exc:
+                return exc
+            return None
+
+        async def singles(items: list[tuple[DevicePoint, Any]], t: float) -> dict[str, PointError | None]:
+            done = await asyncio.gather(*(single(p, v, t) for p, v in items))
+            return {p.name: r for (p, _), r in zip(items, done, strict=True)}
+
+        if not dev.wpm or len(pvs) == 1:
+            return await singles(pvs, timeout_s)
+        addr = str(dev.address)
+        specs = []
+        for p, v in pvs:
+            pv = PropertyValue(propertyIdentifier=PropertyIdentifier(p.property), value=v)
+            if p.priority is not None:
+                pv.priority = p.priority
+            specs.append(WriteAccessSpecification(objectIdentifier=_object_id(p), listOfProperties=[pv]))
+        req = WritePropertyMultipleRequest(
+            listOfWriteAccessSpecs=SequenceOf(WriteAccessSpecification)(specs), destination=dev.address
+        )
+        self.counters["wpm"] += 1
+        t0 = time.monotonic()
+        try:
+            await self._request(req, timeout_s)
+        except TimeoutError:
+            self.counters["timeouts"] += 1
+            self._lost(dev)
+            return {
+                p.name: PointError(p.name, "timeout", f"no answer from {addr} within {timeout_s:g} s") for p, _ in pvs
+            }
+        except WritePropertyMultipleError as exc:
+            failed = exc.firstFailedWriteAttempt
+            k = next(
+                (
+                    i
+                    for i, (p, _) in enumerate(pvs)
+                    if _object_id(p) == failed.objectIdentifier
+                    and (
+                        failed.propertyIdentifier is None or PropertyIdentifier(p.property) == failed.propertyIdentifier
+                    )
+                ),
+                None,
+            )
+            err = exc.errorType
+            if k is None:  # a device that names no point of ours: say so on each
+                return {p.name: _classify_error(p.name, err.errorClass, err.errorCode, addr) for p, _ in pvs}
+            out: dict[str, PointError | None] = {p.name: None for p, _ in pvs[:k]}
+            out[pvs[k][0].name] = _classify_error(pvs[k][0].name, err.errorClass, err.errorCode, addr)
+            if k + 1 < len(pvs):
+                out.update(await singles(pvs[k + 1 :], max(timeout_s - (time.monotonic() - t0), 1e-3)))
+            return out
+        except ErrorRejectAbortNack as exc:
+            if isinstance(exc, RejectPDU) and exc.apduAbortRejectReason == RejectReason.unrecognizedService:
+                log.warning("BACnet device %s refuses WritePropertyMultiple: WriteProperty from now on", addr)
+                dev.wpm = False
+                self.counters["wpm_fallbacks"] += 1
+                return await singles(pvs, max(timeout_s - (time.monotonic() - t0), 1e-3))
+            return {p.name: _classify(p.name, exc, addr) for p, _ in pvs}
+        except OSError as exc:
+            return {p.name: _classify(p.name, exc, addr) for p, _ in pvs}
+        return {p.name: None for p, _ in pvs}
 
     # ---------------------------------------------------------------- COV
 

@@ -17,6 +17,7 @@ Both are asyncio (bacpypes3 is; pymodbus has an asyncio client and server). A fa
 from __future__ import annotations
 
 import abc
+import asyncio
 from dataclasses import dataclass
 from typing import Literal
 
@@ -94,6 +95,27 @@ class Transport(abc.ABC):
     async def relinquish(self, point: DevicePoint, timeout_s: float) -> None:
         """Give the point back to the device (BACnet: write null at ``point.priority``; Modbus: no-op
         unless the map names a relinquish value); raises :class:`PointError`."""
+
+    async def write_many(
+        self, commands: list[tuple[DevicePoint, float | None]], timeout_s: float
+    ) -> dict[str, PointError | None]:
+        """Write several command points at once (value None: relinquish that point); each point maps to None
+        (done) or its :class:`PointError`, none is skipped because another failed. This default runs
+        :meth:`write`/:meth:`relinquish` concurrently; a protocol may batch (BACnet: one
+        WritePropertyMultiple per device)."""
+
+        async def one(point: DevicePoint, value: float | None) -> PointError | None:
+            try:
+                if value is None:
+                    await self.relinquish(point, timeout_s)
+                else:
+                    await self.write(point, value, timeout_s)
+            except PointError as exc:
+                return exc
+            return None
+
+        done = await asyncio.gather(*(one(p, v) for p, v in commands))
+        return {p.name: r for (p, _), r in zip(commands, done, strict=True)}
 
     @abc.abstractmethod
     async def close(self) -> None:
