@@ -604,3 +604,17 @@ def test_notification_noise_does_not_leak(caplog):
     with caplog.at_level(logging.ERROR):
         run(body())
     assert not [r for r in caplog.records if r.levelno >= logging.ERROR], caplog.text
+
+
+def test_bench_bacnet_smoke(capsys, monkeypatch):
+    """The benchmark's entry point with a tiny budget: its JSON line carries the figures, no errors."""
+    import importlib
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))  # the device process too
+    bench = importlib.import_module("bench_bacnet")
+    out = bench.main(["--slots", "3", "--warmup", "1", "--port", "47990", "--configs", "rpm_wpm"])
+    assert out["read_points"] == 19 and out["write_points"] == 9
+    assert out["rpm_wpm_errors"] == 0 and out["rpm_wpm_requests_per_slot"] == 2.0
+    assert 0 < out["rpm_wpm_slot_p50_ms"] < 1000
+    assert capsys.readouterr().out.strip().splitlines()[-1].startswith('{"bench": "bacnet"')
