@@ -584,24 +584,49 @@ def test_stop_releases_the_sockets():
     run(body())
 
 
-def test_notification_noise_does_not_leak(caplog):
-    """A confirmed COV client that goes away must not leave errors in the server's loop."""
+def test_shutdown_with_work_in_flight_is_clean(caplog):
+    """Stopping a device right after a change with a confirmed subscriber, a client that leaves without
+    unsubscribing, closing the transport while a read waits: no error in the loop, nothing left running,
+    the waiting read reports its point ``disconnected``."""
     pts = by_name(points("127.0.0.46:47946"))
     temp = replace(pts["zone1_temperature"], cov=True)
+    dead = replace(pts["battery_soc"], name="dead", address="127.0.0.46:47947")
 
     async def body():
         server = BACnetServer(list(pts.values()), initial=INITIAL)
         await server.start()
+        async with BACnetTransport(cov_confirmed=True, cov_lifetime_s=10.0) as tr:
+            await tr.read([temp], 1.0)
+            await wait_for(lambda: tr.subscribed("zone1_temperature"))
+            server.set_value("zone1_temperature", 30.0)
+            await server.stop()  # the notification is already queued: it still goes out
+            await wait_for(lambda: tr._devices[temp.address].subs["zone1_temperature"].value == 30.0)
+        server = BACnetServer(list(pts.values()), initial=INITIAL)
+        await server.start()
         try:
-            async with BACnetTransport(cov_confirmed=True) as tr:
-                await tr.read([temp], 1.0)
-                await wait_for(lambda: tr.subscribed("zone1_temperature"))
-            server.set_value("zone1_temperature", 30.0)  # the client unsubscribed on close
-            await asyncio.sleep(0.05)
+            tr = BACnetTransport(cov_confirmed=True, cov_lifetime_s=10.0, apdu_timeout_s=0.3)
+            await tr.open()
+            await tr.read([temp], 1.0)
+            await wait_for(lambda: server.subscriptions("zone1_temperature"))
+
+            async def gone(*_args):  # the client vanishes without unsubscribing
+                return None
+
+            tr._unsubscribe = gone
+            await tr.close()
+            server.set_value("zone1_temperature", 31.0)  # a confirmed notification nobody acknowledges
+            await asyncio.sleep(0.5)
         finally:
             await server.stop()
+        tr = BACnetTransport()
+        await tr.open()
+        waiting = asyncio.create_task(tr.read([dead], 5.0))
+        await asyncio.sleep(0.1)
+        await tr.close()
+        got = await waiting
+        assert got["dead"].reason == "disconnected"
 
-    with caplog.at_level(logging.ERROR):
+    with caplog.at_level(logging.WARNING):
         run(body())
     assert not [r for r in caplog.records if r.levelno >= logging.ERROR], caplog.text
 

@@ -295,20 +295,32 @@ async def _open_app(device: DeviceObject, address: IPv4Address, what: str) -> No
     return app
 
 
-def _shut_app(app: NormalApplication) -> None:
-    """Close the application's socket and cancel every timer it left behind (transactions, COV)."""
-    for tr in list(app.asap.clientTransactions) + list(app.asap.serverTransactions):
-        tr.stop_timer()
-    app.asap.clientTransactions.clear()
-    app.asap.serverTransactions.clear()
+async def _shut_app(app: NormalApplication, client: bool) -> None:
+    """Close the application's socket and end everything it left behind: COV subscriptions (no new
+    notification), the datagrams already queued (sent before the socket closes), the transactions' timers
+    (no retry after), the outstanding requests (a client's fail with OSError, so that a read still waiting
+    reports its points ``disconnected``; a server's, its confirmed notifications, resolve with None, which
+    bacpypes3's callback reads as done)."""
     for detection in list(app._cov_detections.values()):
         for sub in list(detection.cov_subscriptions):
             sub.cancel_subscription()
     app._cov_detections.clear()
+    for _ in range(3):  # app.request sends from a task: let those run while the socket is open
+        await asyncio.sleep(0)
+    for tr in list(app.asap.clientTransactions) + list(app.asap.serverTransactions):
+        tr.stop_timer()
+    app.asap.clientTransactions.clear()
+    app.asap.serverTransactions.clear()
     for requests in list(app._requests.values()):
         for _apdu, fut in list(requests):
-            fut.cancel()
+            if fut.done():
+                continue
+            if client:
+                fut.set_exception(ConnectionAbortedError("BACnet transport closed"))
+            else:
+                fut.set_result(None)
     app.close()
+    await asyncio.sleep(0)  # let the transport run connection_lost
 
 
 @dataclass
@@ -525,9 +537,7 @@ class BACnetServer(DeviceServer):
         apps, self._apps = self._apps, {}
         self._served.clear()
         for app in apps.values():
-            _shut_app(app)
-        if apps:
-            await asyncio.sleep(0)  # let the transports run connection_lost
+            await _shut_app(app, client=False)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -706,8 +716,7 @@ class BACnetTransport(Transport):
             await asyncio.gather(*(self._unsubscribe(s, 0.2) for s in subs), return_exceptions=True)
         self._app = None
         self._devices.clear()
-        _shut_app(app)
-        await asyncio.sleep(0)
+        await _shut_app(app, client=True)
 
     async def __aenter__(self) -> BACnetTransport:
         await self.open()
@@ -775,8 +784,9 @@ class BACnetTransport(Transport):
         now = time.monotonic()
         out: dict[str, float | PointError] = {}
         groups: dict[str, list[DevicePoint]] = defaultdict(list)
+        devs: dict[str, _Device] = {}
         for p in points:
-            dev = self._device(p)
+            dev = devs[p.address] = self._device(p)
             if p.cov:
                 sub = dev.subs.get(p.name)
                 if sub is None:
@@ -793,15 +803,13 @@ class BACnetTransport(Transport):
                     sub.active = False
             groups[p.address].append(p)
         if groups:
-            results = await asyncio.gather(
-                *(self._read_device(self._devices[a], pts, timeout_s) for a, pts in groups.items())
-            )
+            results = await asyncio.gather(*(self._read_device(devs[a], pts, timeout_s) for a, pts in groups.items()))
             for res in results:
                 out.update(res)
         # (re)subscribe COV points whose device answered
         for a, pts in groups.items():
-            dev = self._devices[a]
-            if dev.down:
+            dev = devs[a]
+            if dev.down or self._app is None:
                 continue
             for p in pts:
                 sub = dev.subs.get(p.name) if p.cov else None
