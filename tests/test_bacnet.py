@@ -518,6 +518,18 @@ def test_several_devices_in_one_process():
                 await tr.write(by_name(b)["b_zone1_airflow"], 0.625, 1.0)
                 assert server.commanded("b_zone1_airflow") == 0.625
                 assert server.commanded("zone1_airflow") is None
+                # which device answers where, and how each is doing
+                assert await tr.identify("127.0.0.43:47942", 1.0) == 202
+                assert await tr.identify("127.0.0.42:47943", 1.0) == 203
+                with pytest.raises(PointError) as err:
+                    await tr.identify("127.0.0.43:47943", 0.2)
+                assert err.value.reason == "timeout" and err.value.point == "127.0.0.43:47943"
+                status = tr.device_status()
+                assert status["127.0.0.43:47943"]["answering"] is False
+                assert status["127.0.0.43:47943"]["last_answer_s"] is None
+                for address in server.addresses:
+                    assert status[address]["answering"] and status[address]["rpm"]
+                    assert 0 <= status[address]["last_answer_s"] < 2.0
         finally:
             await server.stop()
 

@@ -271,6 +271,13 @@ class _App(NormalApplication):
         self.nsap.bind(self.normal, address=local_address)
         self.add_object(device_object)
 
+    def get_object_id(self, objid: Any) -> Any:
+        """The wildcard device instance 4194303 names this device (bacpypes3 compares the wildcard with a
+        tuple that never equals an ObjectIdentifier, so that it answers unknown-object)."""
+        if self.device_object is not None and objid[0] == ObjectType.device and objid[1] == _MAX_INSTANCE + 1:
+            return self.device_object
+        return super().get_object_id(objid)
+
     async def do_WritePropertyMultipleRequest(self, apdu: Any) -> None:
         """bacpypes3 raises its WritePropertyMultipleError past the application's handlers (it is no
         ExecutionError), so that the client would get no answer at all: answer it here."""
@@ -869,13 +876,17 @@ class BACnetTransport(Transport):
         if all(isinstance(v, PointError) and v.reason == "timeout" for v in res.values()):
             self._lost(dev)
             return
-        now = time.monotonic()
-        if dev.down:
-            log.info("BACnet device %s answers again", dev.address)
-        dev.down, dev.last_ok = False, now
+        self._alive(dev)
+        now = dev.last_ok
         for name, v in res.items():
             if track and not isinstance(v, PointError):
                 self._t_update[name] = now
+
+    def _alive(self, dev: _Device) -> None:
+        """The device answered (an acknowledgement or an error)."""
+        if dev.down:
+            log.info("BACnet device %s answers again", dev.address)
+        dev.down, dev.last_ok = False, time.monotonic()
 
     def _lost(self, dev: _Device) -> None:
         """The device did not answer: its subscriptions may be gone (a restart), poll until it answers."""
@@ -989,9 +1000,18 @@ class BACnetTransport(Transport):
             await self._request(req, timeout_s)
         except TimeoutError:
             self.counters["timeouts"] += 1
+            self._lost(dev)
             raise PointError(point.name, "timeout", f"no answer from {addr} within {timeout_s:g} s") from None
-        except (ErrorRejectAbortNack, OSError) as exc:
+        except ErrorRejectAbortNack as exc:
+            err = _classify(point.name, exc, addr)
+            if err.reason == "timeout":
+                self._lost(dev)
+            else:
+                self._alive(dev)
+            raise err from None
+        except OSError as exc:
             raise _classify(point.name, exc, addr) from None
+        self._alive(dev)
 
     async def write_many(
         self, commands: list[tuple[DevicePoint, float | None]], timeout_s: float
@@ -1069,6 +1089,7 @@ class BACnetTransport(Transport):
                 None,
             )
             err = exc.errorType
+            self._alive(dev)
             if k is None:  # a device that names no point of ours: say so on each
                 return {p.name: _classify_error(p.name, err.errorClass, err.errorCode, addr) for p, _ in pvs}
             out: dict[str, PointError | None] = {p.name: None for p, _ in pvs[:k]}
@@ -1085,7 +1106,54 @@ class BACnetTransport(Transport):
             return {p.name: _classify(p.name, exc, addr) for p, _ in pvs}
         except OSError as exc:
             return {p.name: _classify(p.name, exc, addr) for p, _ in pvs}
+        self._alive(dev)
         return {p.name: None for p, _ in pvs}
+
+    async def identify(self, address: str, timeout_s: float) -> int:
+        """The device object instance of the device at ``address`` (ReadProperty of the wildcard device's
+        object-identifier), to check a map's ``device_instance`` before trusting a site; PointError (named
+        after the address) otherwise."""
+        self._require_app()
+        probe = DevicePoint(address, address=address, object_type="analog-input", object_instance=0)
+        dev = self._device(probe)
+        req = ReadPropertyRequest(
+            objectIdentifier=ObjectIdentifier(("device", 4194303)),
+            propertyIdentifier=PropertyIdentifier("object-identifier"),
+            destination=dev.address,
+        )
+        self.counters["rp"] += 1
+        try:
+            ack = await self._request(req, timeout_s)
+        except (TimeoutError, ErrorRejectAbortNack, OSError) as exc:
+            err = _classify(address, exc, address)
+            if err.reason == "timeout":
+                self._lost(dev)
+            elif err.reason != "disconnected":
+                self._alive(dev)
+            raise err from None
+        self._alive(dev)
+        try:
+            oid = ack.propertyValue.cast_out(ObjectIdentifier)
+            return int(oid[1])
+        except Exception as exc:
+            raise PointError(address, "decode", f"{address}: object-identifier: {exc}") from None
+
+    def device_status(self) -> dict[str, dict[str, Any]]:
+        """Per device address: ``answering`` (it answered, and its last request did not go unanswered),
+        ``last_answer_s`` (seconds since its last answer; None if never), ``rpm``/``wpm`` (it serves the
+        multiple services, as far as known), ``cov_active`` (acknowledged subscriptions). For the adapter's
+        diagnostics."""
+        now = time.monotonic()
+        return {
+            key: {
+                "answering": not d.down and d.last_ok > -math.inf,
+                "last_answer_s": None if d.last_ok == -math.inf else now - d.last_ok,
+                "rpm": d.rpm,
+                "wpm": d.wpm,
+                "cov_active": sum(s.active for s in d.subs.values()),
+            }
+            for key, d in self._devices.items()
+        }
 
     # ---------------------------------------------------------------- COV
 
