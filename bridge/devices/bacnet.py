@@ -20,7 +20,10 @@ The client
 - A failed point maps to a :class:`~bridge.devices.base.PointError`: ``unknown`` (no such object or
   property on the device), ``refused`` (any other BACnet error, reject or abort), ``timeout`` (no answer
   within ``timeout_s``), ``decode`` (a value that is not a number), ``disconnected`` (the socket failed).
-- ``write`` writes the present-value at ``point.priority``; ``relinquish`` writes null at that priority.
+- ``write`` writes the present-value at ``point.priority``; ``relinquish`` writes null at that priority
+  (a point without a priority has no slot: nothing is sent). ``write_many`` sends one
+  WritePropertyMultiple per device (values or nulls), each point getting its own outcome; a device that
+  rejects the service is written with WriteProperty from then on.
 - Points with ``cov=True`` are subscribed (SubscribeCOV, confirmed or not, with a lifetime renewed every
   half lifetime); ``read`` then returns the last notified value without a request. The device notifies
   on each change beyond its COV increment *and on each renewal*, so a healthy COV point is never older
@@ -29,12 +32,19 @@ The client
   a renewal failed), is polled again and re-subscribed as soon as its device answers.
 - A device that restarts loses its subscriptions: reads of it time out while it is down, then recover
   without reopening the transport, and its COV points are re-subscribed.
+- ``identify`` reads a device's instance (to check a map against a site), ``read_units`` the analog
+  points' engineering units, ``device_status`` and ``counters`` feed the adapter's diagnostics.
 
 The server
 ----------
 One bacpypes3 application per device address (several may run in one process, on different loopback
 addresses ``127.0.0.2``, ``127.0.0.3``... or ports). Measurements (points not writable) refuse every
 write with ``property: write-access-denied``; command points accept writes of present-value only.
+
+Around bacpypes3 (0.0.110): cotwin binds each socket itself without SO_REUSEPORT (two devices on one
+address fail at start instead of sharing datagrams); the server answers a WritePropertyMultiple that
+fails (bacpypes3 raises its error past its own handlers, the client would hear nothing) and the wildcard
+device instance 4194303 (bacpypes3 answers unknown-object).
 
 Loopback note: bacpypes3 short-circuits a request sent to any ``127.x.x.x`` address *on its own port* to
 itself, so on one host the client must not bind the devices' port (the default ``127.0.0.1:0`` takes an
