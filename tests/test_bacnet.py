@@ -488,6 +488,31 @@ def test_cov_point_without_notifications_for_cov_stale_s_is_polled():
     run(body())
 
 
+def test_cov_point_on_a_device_without_cov_is_polled_and_asked_again_later():
+    pts = by_name(points("127.0.0.53:47953"))
+    temp = replace(pts["zone1_temperature"], cov=True)
+
+    async def body():
+        server = BACnetServer(list(pts.values()), initial=INITIAL, cov=False)
+        await server.start()
+        try:
+            async with BACnetTransport(cov_lifetime_s=2.0) as tr:
+                for k in range(10):
+                    server.set_value("zone1_temperature", 20.0 + k)
+                    assert (await tr.read([temp], 1.0))["zone1_temperature"] == 20.0 + k  # polled
+                    await asyncio.sleep(0.02)
+                assert not tr.subscribed("zone1_temperature")
+                assert tr.counters["subscribe"] == 1 and tr.counters["subscribe_failed"] == 1  # not every slot
+                assert tr.counters["rpm"] == 10
+                await asyncio.sleep(tr.cov_renew_s)
+                await tr.read([temp], 1.0)
+                await wait_for(lambda: tr.counters["subscribe_failed"] == 2)  # asked again after the period
+        finally:
+            await server.stop()
+
+    run(body())
+
+
 async def wait_for(predicate, limit_s: float = 2.0) -> None:
     t_end = time.monotonic() + limit_s
     while not predicate():

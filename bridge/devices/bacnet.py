@@ -377,6 +377,8 @@ class BACnetServer(DeviceServer):
         Serve ReadPropertyMultiple (False mimics the small controllers that answer ReadProperty only).
     wpm
         Serve WritePropertyMultiple (False: WriteProperty only).
+    cov
+        Accept COV subscriptions (False: SubscribeCOV is rejected, as by devices without COV).
     """
 
     def __init__(
@@ -389,6 +391,7 @@ class BACnetServer(DeviceServer):
         name: str = "cotwin",
         rpm: bool = True,
         wpm: bool = True,
+        cov: bool = True,
     ):
         units, initial, cov_increment = dict(units or {}), dict(initial or {}), dict(cov_increment or {})
         names = {p.name for p in points}
@@ -440,7 +443,7 @@ class BACnetServer(DeviceServer):
                 if j > i and inst == inst2:
                     log.warning("BACnet devices at %s and %s share device instance %d", key, key2, inst)
         self._units, self._initial, self._cov_increment = units, initial, cov_increment
-        self._name, self._rpm, self._wpm = name, rpm, wpm
+        self._name, self._rpm, self._wpm, self._cov = name, rpm, wpm, cov
         self._apps: dict[str, NormalApplication] = {}
         self._served: dict[str, _Served] = {}
 
@@ -491,6 +494,8 @@ class BACnetServer(DeviceServer):
                     app.do_ReadPropertyMultipleRequest = None  # the app rejects: unrecognized-service
                 if not self._wpm:
                     app.do_WritePropertyMultipleRequest = None
+                if not self._cov:
+                    app.do_SubscribeCOVRequest = None
                 self._apps[key] = app
                 for p in self._objects[key]:
                     obj = self._make_object(p)
@@ -605,6 +610,7 @@ class _Subscription:
         self.t_subscribed = -math.inf  # monotonic time of the last acknowledged (re)subscription [s]
         self.notifications = 0
         self.pending = False  # a (re)subscription is on its way
+        self.retry_at = -math.inf  # monotonic time before which a refused subscription is not retried [s]
         self.on_value = None  # callback(point name, t) set by the transport
 
     async def put(self, property_value: Any) -> None:
@@ -830,7 +836,7 @@ class BACnetTransport(Transport):
                 continue
             for p in pts:
                 sub = dev.subs.get(p.name) if p.cov else None
-                if sub is not None and not sub.active and not sub.pending:
+                if sub is not None and not sub.active and not sub.pending and time.monotonic() >= sub.retry_at:
                     sub.pending = True
                     self._spawn(self._subscribe(sub, dev, timeout_s))
         return {p.name: out[p.name] for p in points}
@@ -1217,14 +1223,12 @@ class BACnetTransport(Transport):
         except (TimeoutError, ErrorRejectAbortNack, OSError) as exc:
             sub.active = False
             self.counters["subscribe_failed"] += 1
-            if isinstance(exc, TimeoutError):
-                self._lost(dev)
-            log.warning(
-                "COV subscription of %s at %s failed: %s",
-                sub.point.name,
-                dev.address,
-                _classify(sub.point.name, exc, str(dev.address)) if not isinstance(exc, TimeoutError) else "timeout",
-            )
+            err = _classify(sub.point.name, exc, str(dev.address))
+            if err.reason == "timeout":
+                self._lost(dev)  # re-subscribed as soon as the device answers a poll
+            else:  # the device refuses: polled, and asked again after a renewal period
+                sub.retry_at = time.monotonic() + self.cov_renew_s
+            log.warning("COV subscription of %s failed (%s): polled instead", sub.point.name, err)
             return False
         finally:
             sub.pending = False
