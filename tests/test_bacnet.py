@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from bridge.devices.bacnet import BACnetServer, BACnetTransport
-from bridge.devices.base import DevicePoint, PointError
+from bridge.devices.base import DevicePoint, PointError, Transport
 
 
 def run(coro, limit_s: float = 20.0):
@@ -174,6 +174,80 @@ def test_priority_array_write_and_relinquish():
     run(body())
 
 
+def test_write_many_one_request_per_device_each_point_its_outcome():
+    a = by_name(points("127.0.0.49:47949", device=301))
+    b = by_name([replace(p, name="b_" + p.name, address="127.0.0.50:47949", device_instance=302) for p in a.values()])
+    dead = replace(a["zone1_airflow"], name="dead_airflow", address="127.0.0.51:47949")
+
+    async def body():
+        server = BACnetServer([*a.values(), *b.values()], initial=INITIAL)
+        await server.start()
+        try:
+            async with BACnetTransport() as tr:
+                cmds = [
+                    (a["zone1_airflow"], 0.5),
+                    (a["generator_enable"], 1.0),
+                    (a["battery_power"], -2.5),
+                    (b["b_zone1_airflow"], 0.75),
+                    (b["b_battery_power"], 1.5),
+                ]
+                assert await tr.write_many(cmds, 1.0) == {p.name: None for p, _ in cmds}
+                assert tr.counters["wpm"] == 2 and tr.counters["write"] == 0  # one request per device
+                assert [server.commanded(p.name) for p, _ in cmds] == [0.5, 1.0, -2.5, 0.75, 1.5]
+                assert server.priority_array("battery_power")[7] == -2.5  # at the point's priority
+                # a refused point in the middle: before it done, it refused, after it written one by one
+                ro = replace(a["battery_soc"], writable=True, priority=8)
+                ghost = replace(a["zone1_airflow"], name="ghost", object_instance=99)
+                res = await tr.write_many(
+                    [
+                        (a["zone1_airflow"], 0.25),
+                        (ro, 50.0),
+                        (a["battery_power"], 3.0),
+                        (ghost, 1.0),
+                        (a["generator_enable"], 0.0),
+                    ],
+                    1.0,
+                )
+                assert res["zone1_airflow"] is None and res["battery_power"] is None
+                assert res["generator_enable"] is None
+                assert res["battery_soc"].reason == "refused" and "write-access-denied" in res["battery_soc"].detail
+                assert res["ghost"].reason == "unknown"
+                assert server.commanded("zone1_airflow") == 0.25 and server.commanded("battery_power") == 3.0
+                assert server.commanded("generator_enable") == 0.0 and server.value("battery_soc") == 62.5
+                # relinquish many (None), a dead device on the side
+                res = await tr.write_many([(a["zone1_airflow"], None), (a["battery_power"], None), (dead, 0.5)], 0.3)
+                assert res["zone1_airflow"] is None and res["battery_power"] is None
+                assert res["dead_airflow"].reason == "timeout"
+                assert server.commanded("zone1_airflow") is None and server.commanded("battery_power") is None
+                # the contract's default (concurrent writes) gives the same outcome
+                res = await Transport.write_many(tr, [(a["zone1_airflow"], 0.125), (ro, 1.0)], 1.0)
+                assert res["zone1_airflow"] is None and res["battery_soc"].reason == "refused"
+                assert server.commanded("zone1_airflow") == 0.125
+        finally:
+            await server.stop()
+
+    run(body())
+
+
+def test_write_many_falls_back_to_write_property():
+    pts = by_name(points("127.0.0.52:47952"))
+
+    async def body():
+        server = BACnetServer(list(pts.values()), initial=INITIAL, wpm=False)
+        await server.start()
+        try:
+            async with BACnetTransport() as tr:
+                for v in (0.5, 0.625):
+                    res = await tr.write_many([(pts["zone1_airflow"], v), (pts["battery_power"], 2 * v)], 1.0)
+                    assert res == {"zone1_airflow": None, "battery_power": None}
+                    assert server.commanded("zone1_airflow") == v and server.commanded("battery_power") == 2 * v
+                assert tr.counters["wpm_fallbacks"] == 1 and tr.counters["wpm"] == 1 and tr.counters["write"] == 4
+        finally:
+            await server.stop()
+
+    run(body())
+
+
 def test_write_to_a_measurement_is_refused():
     pts = by_name(points("127.0.0.34:47934"))
 
@@ -231,6 +305,7 @@ def test_timeout_against_addresses_without_device_does_not_hold_up_the_others():
     live = points("127.0.0.36:47936")
     dead = [replace(p, name=p.name + "_dead", address="127.0.0.37:47937") for p in live]
     dead2 = [replace(p, name=p.name + "_dead2", address="127.0.0.37:47938") for p in live]
+    dead3 = [replace(p, name=p.name + "_dead3", address="127.0.0.37:47939") for p in live]
 
     async def body():
         server = BACnetServer(live, units=UNITS, initial=INITIAL)
@@ -238,16 +313,16 @@ def test_timeout_against_addresses_without_device_does_not_hold_up_the_others():
         try:
             async with BACnetTransport() as tr:
                 t0 = time.perf_counter()
-                got = await tr.read(dead + live + dead2, 0.3)
+                got = await tr.read(dead + live + dead2 + dead3, 0.5)
                 elapsed = time.perf_counter() - t0
-                assert 0.28 <= elapsed < 0.5, elapsed  # devices in parallel: one timeout, not two
-                for p in dead + dead2:
+                assert 0.48 <= elapsed < 1.0, elapsed  # devices in parallel: one timeout, not three
+                for p in dead + dead2 + dead3:
                     assert got[p.name].reason == "timeout", got[p.name]
                 np.testing.assert_allclose(got["battery_soc"], 62.5)
                 with pytest.raises(PointError) as err:
                     await tr.write(dead[4], 0.5, 0.2)
                 assert err.value.reason == "timeout"
-                assert tr.counters["timeouts"] == 3
+                assert tr.counters["timeouts"] == 4
                 assert not tr._app.asap.clientTransactions  # the abandoned transactions were dropped
         finally:
             await server.stop()
@@ -413,6 +488,31 @@ def test_cov_point_without_notifications_for_cov_stale_s_is_polled():
     run(body())
 
 
+def test_cov_point_on_a_device_without_cov_is_polled_and_asked_again_later():
+    pts = by_name(points("127.0.0.53:47953"))
+    temp = replace(pts["zone1_temperature"], cov=True)
+
+    async def body():
+        server = BACnetServer(list(pts.values()), initial=INITIAL, cov=False)
+        await server.start()
+        try:
+            async with BACnetTransport(cov_lifetime_s=2.0) as tr:
+                for k in range(10):
+                    server.set_value("zone1_temperature", 20.0 + k)
+                    assert (await tr.read([temp], 1.0))["zone1_temperature"] == 20.0 + k  # polled
+                    await asyncio.sleep(0.02)
+                assert not tr.subscribed("zone1_temperature")
+                assert tr.counters["subscribe"] == 1 and tr.counters["subscribe_failed"] == 1  # not every slot
+                assert tr.counters["rpm"] == 10
+                await asyncio.sleep(tr.cov_renew_s)
+                await tr.read([temp], 1.0)
+                await wait_for(lambda: tr.counters["subscribe_failed"] == 2)  # asked again after the period
+        finally:
+            await server.stop()
+
+    run(body())
+
+
 async def wait_for(predicate, limit_s: float = 2.0) -> None:
     t_end = time.monotonic() + limit_s
     while not predicate():
@@ -443,6 +543,18 @@ def test_several_devices_in_one_process():
                 await tr.write(by_name(b)["b_zone1_airflow"], 0.625, 1.0)
                 assert server.commanded("b_zone1_airflow") == 0.625
                 assert server.commanded("zone1_airflow") is None
+                # which device answers where, and how each is doing
+                assert await tr.identify("127.0.0.43:47942", 1.0) == 202
+                assert await tr.identify("127.0.0.42:47943", 1.0) == 203
+                with pytest.raises(PointError) as err:
+                    await tr.identify("127.0.0.43:47943", 0.2)
+                assert err.value.reason == "timeout" and err.value.point == "127.0.0.43:47943"
+                status = tr.device_status()
+                assert status["127.0.0.43:47943"]["answering"] is False
+                assert status["127.0.0.43:47943"]["last_answer_s"] is None
+                for address in server.addresses:
+                    assert status[address]["answering"] and status[address]["rpm"]
+                    assert 0 <= status[address]["last_answer_s"] < 2.0
         finally:
             await server.stop()
 
@@ -509,23 +621,62 @@ def test_stop_releases_the_sockets():
     run(body())
 
 
-def test_notification_noise_does_not_leak(caplog):
-    """A confirmed COV client that goes away must not leave errors in the server's loop."""
+def test_shutdown_with_work_in_flight_is_clean(caplog):
+    """Stopping a device right after a change with a confirmed subscriber, a client that leaves without
+    unsubscribing, closing the transport while a read waits: no error in the loop, nothing left running,
+    the waiting read reports its point ``disconnected``."""
     pts = by_name(points("127.0.0.46:47946"))
     temp = replace(pts["zone1_temperature"], cov=True)
+    dead = replace(pts["battery_soc"], name="dead", address="127.0.0.46:47947")
 
     async def body():
         server = BACnetServer(list(pts.values()), initial=INITIAL)
         await server.start()
+        async with BACnetTransport(cov_confirmed=True, cov_lifetime_s=10.0) as tr:
+            await tr.read([temp], 1.0)
+            await wait_for(lambda: tr.subscribed("zone1_temperature"))
+            server.set_value("zone1_temperature", 30.0)
+            await server.stop()  # the notification is already queued: it still goes out
+            await wait_for(lambda: tr._devices[temp.address].subs["zone1_temperature"].value == 30.0)
+        server = BACnetServer(list(pts.values()), initial=INITIAL)
+        await server.start()
         try:
-            async with BACnetTransport(cov_confirmed=True) as tr:
-                await tr.read([temp], 1.0)
-                await wait_for(lambda: tr.subscribed("zone1_temperature"))
-            server.set_value("zone1_temperature", 30.0)  # the client unsubscribed on close
-            await asyncio.sleep(0.05)
+            tr = BACnetTransport(cov_confirmed=True, cov_lifetime_s=10.0, apdu_timeout_s=0.3)
+            await tr.open()
+            await tr.read([temp], 1.0)
+            await wait_for(lambda: server.subscriptions("zone1_temperature"))
+
+            async def gone(*_args):  # the client vanishes without unsubscribing
+                return None
+
+            tr._unsubscribe = gone
+            await tr.close()
+            server.set_value("zone1_temperature", 31.0)  # a confirmed notification nobody acknowledges
+            await asyncio.sleep(0.5)
         finally:
             await server.stop()
+        tr = BACnetTransport()
+        await tr.open()
+        waiting = asyncio.create_task(tr.read([dead], 5.0))
+        await asyncio.sleep(0.1)
+        await tr.close()
+        got = await waiting
+        assert got["dead"].reason == "disconnected"
 
-    with caplog.at_level(logging.ERROR):
+    with caplog.at_level(logging.WARNING):
         run(body())
     assert not [r for r in caplog.records if r.levelno >= logging.ERROR], caplog.text
+
+
+def test_bench_bacnet_smoke(capsys, monkeypatch):
+    """The benchmark's entry point with a tiny budget: its JSON line carries the figures, no errors."""
+    import importlib
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))  # the device process too
+    bench = importlib.import_module("bench_bacnet")
+    out = bench.main(["--slots", "3", "--warmup", "1", "--port", "47990", "--configs", "rpm_wpm"])
+    assert out["read_points"] == 19 and out["write_points"] == 9
+    assert out["rpm_wpm_errors"] == 0 and out["rpm_wpm_requests_per_slot"] == 2.0
+    assert 0 < out["rpm_wpm_slot_p50_ms"] < 1000
+    assert capsys.readouterr().out.strip().splitlines()[-1].startswith('{"bench": "bacnet"')

@@ -20,7 +20,10 @@ The client
 - A failed point maps to a :class:`~bridge.devices.base.PointError`: ``unknown`` (no such object or
   property on the device), ``refused`` (any other BACnet error, reject or abort), ``timeout`` (no answer
   within ``timeout_s``), ``decode`` (a value that is not a number), ``disconnected`` (the socket failed).
-- ``write`` writes the present-value at ``point.priority``; ``relinquish`` writes null at that priority.
+- ``write`` writes the present-value at ``point.priority``; ``relinquish`` writes null at that priority
+  (a point without a priority has no slot: nothing is sent). ``write_many`` sends one
+  WritePropertyMultiple per device (values or nulls), each point getting its own outcome; a device that
+  rejects the service is written with WriteProperty from then on.
 - Points with ``cov=True`` are subscribed (SubscribeCOV, confirmed or not, with a lifetime renewed every
   half lifetime); ``read`` then returns the last notified value without a request. The device notifies
   on each change beyond its COV increment *and on each renewal*, so a healthy COV point is never older
@@ -29,12 +32,19 @@ The client
   a renewal failed), is polled again and re-subscribed as soon as its device answers.
 - A device that restarts loses its subscriptions: reads of it time out while it is down, then recover
   without reopening the transport, and its COV points are re-subscribed.
+- ``identify`` reads a device's instance (to check a map against a site), ``read_units`` the analog
+  points' engineering units, ``device_status`` and ``counters`` feed the adapter's diagnostics.
 
 The server
 ----------
 One bacpypes3 application per device address (several may run in one process, on different loopback
 addresses ``127.0.0.2``, ``127.0.0.3``... or ports). Measurements (points not writable) refuse every
 write with ``property: write-access-denied``; command points accept writes of present-value only.
+
+Around bacpypes3 (0.0.110): cotwin binds each socket itself without SO_REUSEPORT (two devices on one
+address fail at start instead of sharing datagrams); the server answers a WritePropertyMultiple that
+fails (bacpypes3 raises its error past its own handlers, the client would hear nothing) and the wildcard
+device instance 4194303 (bacpypes3 answers unknown-object).
 
 Loopback note: bacpypes3 short-circuits a request sent to any ``127.x.x.x`` address *on its own port* to
 itself, so on one host the client must not bind the devices' port (the default ``127.0.0.1:0`` takes an
@@ -62,6 +72,8 @@ from bacpypes3.apdu import (
     RejectPDU,
     RejectReason,
     SubscribeCOVRequest,
+    WritePropertyMultipleError,
+    WritePropertyMultipleRequest,
     WritePropertyRequest,
 )
 from bacpypes3.app import Application
@@ -72,7 +84,9 @@ from bacpypes3.basetypes import (
     ObjectType,
     PropertyIdentifier,
     PropertyReference,
+    PropertyValue,
     ReadAccessSpecification,
+    WriteAccessSpecification,
 )
 from bacpypes3.comm import bind
 from bacpypes3.constructeddata import SequenceOf
@@ -267,6 +281,25 @@ class _App(NormalApplication):
         self.nsap.bind(self.normal, address=local_address)
         self.add_object(device_object)
 
+    def get_object_id(self, objid: Any) -> Any:
+        """The wildcard device instance 4194303 names this device (bacpypes3 compares the wildcard with a
+        tuple that never equals an ObjectIdentifier, so that it answers unknown-object)."""
+        if self.device_object is not None and objid[0] == ObjectType.device and objid[1] == _MAX_INSTANCE + 1:
+            return self.device_object
+        return super().get_object_id(objid)
+
+    async def do_WritePropertyMultipleRequest(self, apdu: Any) -> None:
+        """bacpypes3 raises its WritePropertyMultipleError past the application's handlers (it is no
+        ExecutionError), so that the client would get no answer at all: answer it here."""
+        try:
+            await super().do_WritePropertyMultipleRequest(apdu)
+        except WritePropertyMultipleError as err:
+            await self.response(
+                WritePropertyMultipleError(
+                    errorType=err.errorType, firstFailedWriteAttempt=err.firstFailedWriteAttempt, context=apdu
+                )
+            )
+
 
 async def _open_app(device: DeviceObject, address: IPv4Address, what: str) -> NormalApplication:
     """A bacpypes3 application bound to ``address``, ready to send (its datagram endpoint is up)."""
@@ -279,20 +312,32 @@ async def _open_app(device: DeviceObject, address: IPv4Address, what: str) -> No
     return app
 
 
-def _shut_app(app: NormalApplication) -> None:
-    """Close the application's socket and cancel every timer it left behind (transactions, COV)."""
-    for tr in list(app.asap.clientTransactions) + list(app.asap.serverTransactions):
-        tr.stop_timer()
-    app.asap.clientTransactions.clear()
-    app.asap.serverTransactions.clear()
+async def _shut_app(app: NormalApplication, client: bool) -> None:
+    """Close the application's socket and end everything it left behind: COV subscriptions (no new
+    notification), the datagrams already queued (sent before the socket closes), the transactions' timers
+    (no retry after), the outstanding requests (a client's fail with OSError, so that a read still waiting
+    reports its points ``disconnected``; a server's, its confirmed notifications, resolve with None, which
+    bacpypes3's callback reads as done)."""
     for detection in list(app._cov_detections.values()):
         for sub in list(detection.cov_subscriptions):
             sub.cancel_subscription()
     app._cov_detections.clear()
+    for _ in range(3):  # app.request sends from a task: let those run while the socket is open
+        await asyncio.sleep(0)
+    for tr in list(app.asap.clientTransactions) + list(app.asap.serverTransactions):
+        tr.stop_timer()
+    app.asap.clientTransactions.clear()
+    app.asap.serverTransactions.clear()
     for requests in list(app._requests.values()):
         for _apdu, fut in list(requests):
-            fut.cancel()
+            if fut.done():
+                continue
+            if client:
+                fut.set_exception(ConnectionAbortedError("BACnet transport closed"))
+            else:
+                fut.set_result(None)
     app.close()
+    await asyncio.sleep(0)  # let the transport run connection_lost
 
 
 @dataclass
@@ -330,6 +375,10 @@ class BACnetServer(DeviceServer):
         Prefix of the device objects' names.
     rpm
         Serve ReadPropertyMultiple (False mimics the small controllers that answer ReadProperty only).
+    wpm
+        Serve WritePropertyMultiple (False: WriteProperty only).
+    cov
+        Accept COV subscriptions (False: SubscribeCOV is rejected, as by devices without COV).
     """
 
     def __init__(
@@ -341,6 +390,8 @@ class BACnetServer(DeviceServer):
         cov_increment: dict[str, float] | None = None,
         name: str = "cotwin",
         rpm: bool = True,
+        wpm: bool = True,
+        cov: bool = True,
     ):
         units, initial, cov_increment = dict(units or {}), dict(initial or {}), dict(cov_increment or {})
         names = {p.name for p in points}
@@ -392,7 +443,7 @@ class BACnetServer(DeviceServer):
                 if j > i and inst == inst2:
                     log.warning("BACnet devices at %s and %s share device instance %d", key, key2, inst)
         self._units, self._initial, self._cov_increment = units, initial, cov_increment
-        self._name, self._rpm = name, rpm
+        self._name, self._rpm, self._wpm, self._cov = name, rpm, wpm, cov
         self._apps: dict[str, NormalApplication] = {}
         self._served: dict[str, _Served] = {}
 
@@ -441,6 +492,10 @@ class BACnetServer(DeviceServer):
                 app = await _open_app(device, addr, f"BACnet device {inst}")
                 if not self._rpm:
                     app.do_ReadPropertyMultipleRequest = None  # the app rejects: unrecognized-service
+                if not self._wpm:
+                    app.do_WritePropertyMultipleRequest = None
+                if not self._cov:
+                    app.do_SubscribeCOVRequest = None
                 self._apps[key] = app
                 for p in self._objects[key]:
                     obj = self._make_object(p)
@@ -504,9 +559,7 @@ class BACnetServer(DeviceServer):
         apps, self._apps = self._apps, {}
         self._served.clear()
         for app in apps.values():
-            _shut_app(app)
-        if apps:
-            await asyncio.sleep(0)  # let the transports run connection_lost
+            await _shut_app(app, client=False)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -557,11 +610,12 @@ class _Subscription:
         self.t_subscribed = -math.inf  # monotonic time of the last acknowledged (re)subscription [s]
         self.notifications = 0
         self.pending = False  # a (re)subscription is on its way
+        self.retry_at = -math.inf  # monotonic time before which a refused subscription is not retried [s]
         self.on_value = None  # callback(point name, t) set by the transport
 
     async def put(self, property_value: Any) -> None:
-        if property_value.propertyIdentifier != _PRESENT_VALUE or not self.active:
-            return
+        if property_value.propertyIdentifier != _PRESENT_VALUE or not (self.active or self.pending):
+            return  # a late notification of a subscription given up
         cls = _VENDOR.get_object_class(self.monitored_object_identifier[0])
         try:
             self.value = _decode(property_value.value.cast_out(cls.get_property_type("presentValue")))
@@ -578,6 +632,7 @@ class _Subscription:
 class _Device:
     address: IPv4Address
     rpm: bool = True
+    wpm: bool = True
     last_ok: float = -math.inf  # monotonic time of the last answer [s]
     down: bool = False  # the last request got no answer
     subs: dict[str, _Subscription] = field(default_factory=dict)
@@ -641,8 +696,8 @@ class BACnetTransport(Transport):
         self._renewer: asyncio.Task | None = None
         self._next_proc_id = 1
         self.counters: dict[str, int] = defaultdict(int)
-        """Requests and outcomes: ``rpm``, ``rp``, ``write``, ``subscribe``, ``cov_notifications``,
-        ``timeouts``, ``rpm_fallbacks``, ``subscribe_failed``."""
+        """Requests and outcomes: ``rpm``, ``rp``, ``wpm``, ``write``, ``subscribe``, ``cov_notifications``,
+        ``timeouts``, ``rpm_fallbacks``, ``wpm_fallbacks``, ``subscribe_failed``."""
 
     # ---------------------------------------------------------------- lifecycle
 
@@ -684,8 +739,7 @@ class BACnetTransport(Transport):
             await asyncio.gather(*(self._unsubscribe(s, 0.2) for s in subs), return_exceptions=True)
         self._app = None
         self._devices.clear()
-        _shut_app(app)
-        await asyncio.sleep(0)
+        await _shut_app(app, client=True)
 
     async def __aenter__(self) -> BACnetTransport:
         await self.open()
@@ -753,8 +807,9 @@ class BACnetTransport(Transport):
         now = time.monotonic()
         out: dict[str, float | PointError] = {}
         groups: dict[str, list[DevicePoint]] = defaultdict(list)
+        devs: dict[str, _Device] = {}
         for p in points:
-            dev = self._device(p)
+            dev = devs[p.address] = self._device(p)
             if p.cov:
                 sub = dev.subs.get(p.name)
                 if sub is None:
@@ -771,19 +826,17 @@ class BACnetTransport(Transport):
                     sub.active = False
             groups[p.address].append(p)
         if groups:
-            results = await asyncio.gather(
-                *(self._read_device(self._devices[a], pts, timeout_s) for a, pts in groups.items())
-            )
+            results = await asyncio.gather(*(self._read_device(devs[a], pts, timeout_s) for a, pts in groups.items()))
             for res in results:
                 out.update(res)
         # (re)subscribe COV points whose device answered
         for a, pts in groups.items():
-            dev = self._devices[a]
-            if dev.down:
+            dev = devs[a]
+            if dev.down or self._app is None:
                 continue
             for p in pts:
                 sub = dev.subs.get(p.name) if p.cov else None
-                if sub is not None and not sub.active and not sub.pending:
+                if sub is not None and not sub.active and not sub.pending and time.monotonic() >= sub.retry_at:
                     sub.pending = True
                     self._spawn(self._subscribe(sub, dev, timeout_s))
         return {p.name: out[p.name] for p in points}
@@ -839,13 +892,17 @@ class BACnetTransport(Transport):
         if all(isinstance(v, PointError) and v.reason == "timeout" for v in res.values()):
             self._lost(dev)
             return
-        now = time.monotonic()
-        if dev.down:
-            log.info("BACnet device %s answers again", dev.address)
-        dev.down, dev.last_ok = False, now
+        self._alive(dev)
+        now = dev.last_ok
         for name, v in res.items():
             if track and not isinstance(v, PointError):
                 self._t_update[name] = now
+
+    def _alive(self, dev: _Device) -> None:
+        """The device answered (an acknowledgement or an error)."""
+        if dev.down:
+            log.info("BACnet device %s answers again", dev.address)
+        dev.down, dev.last_ok = False, time.monotonic()
 
     def _lost(self, dev: _Device) -> None:
         """The device did not answer: its subscriptions may be gone (a restart), poll until it answers."""
@@ -959,9 +1016,160 @@ class BACnetTransport(Transport):
             await self._request(req, timeout_s)
         except TimeoutError:
             self.counters["timeouts"] += 1
+            self._lost(dev)
             raise PointError(point.name, "timeout", f"no answer from {addr} within {timeout_s:g} s") from None
-        except (ErrorRejectAbortNack, OSError) as exc:
+        except ErrorRejectAbortNack as exc:
+            err = _classify(point.name, exc, addr)
+            if err.reason == "timeout":
+                self._lost(dev)
+            else:
+                self._alive(dev)
+            raise err from None
+        except OSError as exc:
             raise _classify(point.name, exc, addr) from None
+        self._alive(dev)
+
+    async def write_many(
+        self, commands: list[tuple[DevicePoint, float | None]], timeout_s: float
+    ) -> dict[str, PointError | None]:
+        """Write (value None: relinquish) several command points: one WritePropertyMultiple per device, the
+        devices concurrently. Each point maps to None (done) or its PointError. A device processes a
+        WritePropertyMultiple in order and stops at its first failure: the points before it are done, the
+        failed one gets its error, the ones after it are written one by one. A device that rejects the
+        service is written with WriteProperty (concurrently) from then on. ValueError (naming the point)
+        for a value that is not finite."""
+        self._require_app()
+        if not timeout_s > 0:
+            raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
+        out: dict[str, PointError | None] = {}
+        groups: dict[str, list[tuple[DevicePoint, Any]]] = defaultdict(list)
+        for p, v in commands:
+            self._device(p)
+            if v is None and p.priority is None:
+                out[p.name] = None  # no slot to give back
+                continue
+            groups[p.address].append((p, Null(()) if v is None else _encode(p, v)))
+        for res in await asyncio.gather(
+            *(self._write_device(self._devices[a], pv, timeout_s) for a, pv in groups.items())
+        ):
+            out.update(res)
+        return {p.name: out[p.name] for p, _ in commands}
+
+    async def _write_device(
+        self, dev: _Device, pvs: list[tuple[DevicePoint, Any]], timeout_s: float
+    ) -> dict[str, PointError | None]:
+        async def single(p: DevicePoint, v: Any, t: float) -> PointError | None:
+            try:
+                await self._write(p, v, t)
+            except PointError as exc:
+                return exc
+            return None
+
+        async def singles(items: list[tuple[DevicePoint, Any]], t: float) -> dict[str, PointError | None]:
+            done = await asyncio.gather(*(single(p, v, t) for p, v in items))
+            return {p.name: r for (p, _), r in zip(items, done, strict=True)}
+
+        if not dev.wpm or len(pvs) == 1:
+            return await singles(pvs, timeout_s)
+        addr = str(dev.address)
+        specs = []
+        for p, v in pvs:
+            pv = PropertyValue(propertyIdentifier=PropertyIdentifier(p.property), value=v)
+            if p.priority is not None:
+                pv.priority = p.priority
+            specs.append(WriteAccessSpecification(objectIdentifier=_object_id(p), listOfProperties=[pv]))
+        req = WritePropertyMultipleRequest(
+            listOfWriteAccessSpecs=SequenceOf(WriteAccessSpecification)(specs), destination=dev.address
+        )
+        self.counters["wpm"] += 1
+        t0 = time.monotonic()
+        try:
+            await self._request(req, timeout_s)
+        except TimeoutError:
+            self.counters["timeouts"] += 1
+            self._lost(dev)
+            return {
+                p.name: PointError(p.name, "timeout", f"no answer from {addr} within {timeout_s:g} s") for p, _ in pvs
+            }
+        except WritePropertyMultipleError as exc:
+            failed = exc.firstFailedWriteAttempt
+            k = next(
+                (
+                    i
+                    for i, (p, _) in enumerate(pvs)
+                    if _object_id(p) == failed.objectIdentifier
+                    and (
+                        failed.propertyIdentifier is None or PropertyIdentifier(p.property) == failed.propertyIdentifier
+                    )
+                ),
+                None,
+            )
+            err = exc.errorType
+            self._alive(dev)
+            if k is None:  # a device that names no point of ours: say so on each
+                return {p.name: _classify_error(p.name, err.errorClass, err.errorCode, addr) for p, _ in pvs}
+            out: dict[str, PointError | None] = {p.name: None for p, _ in pvs[:k]}
+            out[pvs[k][0].name] = _classify_error(pvs[k][0].name, err.errorClass, err.errorCode, addr)
+            if k + 1 < len(pvs):
+                out.update(await singles(pvs[k + 1 :], max(timeout_s - (time.monotonic() - t0), 1e-3)))
+            return out
+        except ErrorRejectAbortNack as exc:
+            if isinstance(exc, RejectPDU) and exc.apduAbortRejectReason == RejectReason.unrecognizedService:
+                log.warning("BACnet device %s refuses WritePropertyMultiple: WriteProperty from now on", addr)
+                dev.wpm = False
+                self.counters["wpm_fallbacks"] += 1
+                return await singles(pvs, max(timeout_s - (time.monotonic() - t0), 1e-3))
+            return {p.name: _classify(p.name, exc, addr) for p, _ in pvs}
+        except OSError as exc:
+            return {p.name: _classify(p.name, exc, addr) for p, _ in pvs}
+        self._alive(dev)
+        return {p.name: None for p, _ in pvs}
+
+    async def identify(self, address: str, timeout_s: float) -> int:
+        """The device object instance of the device at ``address`` (ReadProperty of the wildcard device's
+        object-identifier), to check a map's ``device_instance`` before trusting a site; PointError (named
+        after the address) otherwise."""
+        self._require_app()
+        probe = DevicePoint(address, address=address, object_type="analog-input", object_instance=0)
+        dev = self._device(probe)
+        req = ReadPropertyRequest(
+            objectIdentifier=ObjectIdentifier(("device", 4194303)),
+            propertyIdentifier=PropertyIdentifier("object-identifier"),
+            destination=dev.address,
+        )
+        self.counters["rp"] += 1
+        try:
+            ack = await self._request(req, timeout_s)
+        except (TimeoutError, ErrorRejectAbortNack, OSError) as exc:
+            err = _classify(address, exc, address)
+            if err.reason == "timeout":
+                self._lost(dev)
+            elif err.reason != "disconnected":
+                self._alive(dev)
+            raise err from None
+        self._alive(dev)
+        try:
+            oid = ack.propertyValue.cast_out(ObjectIdentifier)
+            return int(oid[1])
+        except Exception as exc:
+            raise PointError(address, "decode", f"{address}: object-identifier: {exc}") from None
+
+    def device_status(self) -> dict[str, dict[str, Any]]:
+        """Per device address: ``answering`` (it answered, and its last request did not go unanswered),
+        ``last_answer_s`` (seconds since its last answer; None if never), ``rpm``/``wpm`` (it serves the
+        multiple services, as far as known), ``cov_active`` (acknowledged subscriptions). For the adapter's
+        diagnostics."""
+        now = time.monotonic()
+        return {
+            key: {
+                "answering": not d.down and d.last_ok > -math.inf,
+                "last_answer_s": None if d.last_ok == -math.inf else now - d.last_ok,
+                "rpm": d.rpm,
+                "wpm": d.wpm,
+                "cov_active": sum(s.active for s in d.subs.values()),
+            }
+            for key, d in self._devices.items()
+        }
 
     # ---------------------------------------------------------------- COV
 
@@ -972,8 +1180,13 @@ class BACnetTransport(Transport):
         return None if t is None else time.monotonic() - t
 
     def subscribed(self, name: str) -> bool:
-        """Whether the point has an active COV subscription (its reads are served from notifications)."""
-        return any(d.subs.get(name) is not None and d.subs[name].active for d in self._devices.values())
+        """Whether the point's reads are served from COV notifications: its subscription is acknowledged and
+        has not been lost since, and a notification arrived."""
+        for d in self._devices.values():
+            sub = d.subs.get(name)
+            if sub is not None and sub.active and sub.value is not None:
+                return True
+        return False
 
     def _new_subscription(self, p: DevicePoint, dev: _Device) -> _Subscription:
         app = self._require_app()
@@ -1005,23 +1218,21 @@ class BACnetTransport(Transport):
         )
         self.counters["subscribe"] += 1
         was_active = sub.active
-        sub.active = True  # accept the notification that follows the acknowledgement
         try:
             await self._request(req, timeout_s)
         except (TimeoutError, ErrorRejectAbortNack, OSError) as exc:
             sub.active = False
             self.counters["subscribe_failed"] += 1
-            if isinstance(exc, TimeoutError):
-                self._lost(dev)
-            log.warning(
-                "COV subscription of %s at %s failed: %s",
-                sub.point.name,
-                dev.address,
-                _classify(sub.point.name, exc, str(dev.address)) if not isinstance(exc, TimeoutError) else "timeout",
-            )
+            err = _classify(sub.point.name, exc, str(dev.address))
+            if err.reason == "timeout":
+                self._lost(dev)  # re-subscribed as soon as the device answers a poll
+            else:  # the device refuses: polled, and asked again after a renewal period
+                sub.retry_at = time.monotonic() + self.cov_renew_s
+            log.warning("COV subscription of %s failed (%s): polled instead", sub.point.name, err)
             return False
         finally:
             sub.pending = False
+        sub.active = True
         sub.t_subscribed = time.monotonic()
         if not was_active:
             log.info("COV point %s subscribed at %s (lifetime %g s)", sub.point.name, dev.address, self.cov_lifetime_s)
