@@ -263,26 +263,40 @@ class PointIO:
                 self.stale_now.discard(p.signal)
         return vals
 
-    async def write(self, signal: str, value: float) -> bool:
-        """Write a command signal (cotwin's units, clipped to its range); False if it failed (counted)."""
+    def _device_value(self, signal: str, value: float) -> tuple[MapPoint, float]:
+        """A command signal's point and device value (cotwin's units clipped to its range, counted)."""
         p = self.pm.points[signal]
         v = float(value)
         if not p.in_range(v):
             self.clipped[signal] += 1
             v = p.clip(v) if math.isfinite(v) else p.range[0]
+        return p, p.to_device(v)
+
+    async def write(self, signal: str, value: float) -> bool:
+        """Write a command signal (cotwin's units, clipped to its range); False if it failed (counted)."""
+        p, v = self._device_value(signal, value)
         try:
-            await self.transports[p.protocol].write(p.point, p.to_device(v), self.pm.timeout_s)
+            await self.transports[p.protocol].write(p.point, v, self.pm.timeout_s)
             return True
         except PointError as e:
             self._fail(e, write=True)
             return False
 
     async def write_setpoints(self, sp: Setpoints) -> int:
-        """A slot's setpoints to the command points (all at once); returns how many writes failed."""
-        jobs = [self.write(f"command.flow_kg_s.{z}", float(sp.flow_kg_s[i])) for i, z in enumerate(self.pm.zones)]
-        jobs += [self.write("command.battery_kw", float(sp.battery_kw)), self.write("command.dg_kw", float(sp.dg_kw))]
-        ok = await asyncio.gather(*jobs)
-        return sum(not x for x in ok)
+        """A slot's setpoints to the command points, one batch per protocol (BACnet: one
+        WritePropertyMultiple per device); returns how many writes failed (each counted)."""
+        values = {f"command.flow_kg_s.{z}": float(sp.flow_kg_s[i]) for i, z in enumerate(self.pm.zones)}
+        values.update({"command.battery_kw": float(sp.battery_kw), "command.dg_kw": float(sp.dg_kw)})
+        batches: dict[str, list] = {}
+        for signal, value in values.items():
+            p, v = self._device_value(signal, value)
+            batches.setdefault(p.protocol, []).append((p.point, v))
+        done = await asyncio.gather(*(self.transports[proto].write_many(cmds, self.pm.timeout_s)
+                                      for proto, cmds in batches.items()))
+        failed = [e for outcome in done for e in outcome.values() if e is not None]
+        for e in failed:
+            self._fail(e, write=True)
+        return len(failed)
 
     async def relinquish_all(self) -> int:
         """Give every command point back to its device (BACnet: null at the priority; Modbus: the map's
