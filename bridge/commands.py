@@ -12,7 +12,7 @@ import signal
 import sys
 
 from .cli import _controller_options, controller_help
-from .keys import MAX_BUILDINGS
+from .keys import DRAIN_S, MAX_BUILDINGS
 from .session import add_zenoh_args, loopback_endpoint, zenoh_options
 
 __all__ = ["add_subcommands"]
@@ -174,7 +174,7 @@ def cmd_record(args) -> int:
 
     out = run_recorder(path=args.out, site=args.site, live=live, on_ready=ready,
                        buildings=args.buildings.split(",") if args.buildings else None,
-                       max_buildings=args.max_buildings, summary=args.summary, **zo)
+                       max_buildings=args.max_buildings, summary=args.summary, drain_s=args.drain_s, **zo)
     _print(out, args.json, f"cotwin record: {out['messages']} messages into {out['path']}")
     if not out["messages"]:  # said, and a failure: nothing of site args.site reached the recorder
         _say(f"cotwin record: no message of site {args.site!r} arrived (endpoints: listen {zo['listen']}, connect "
@@ -387,6 +387,9 @@ def add_subcommands(sub, add_controller_args) -> None:
     s.add_argument("--max-buildings", type=int, default=MAX_BUILDINGS,
                    help=f"without --buildings: record the first N buildings that show up (default {MAX_BUILDINGS})")
     s.add_argument("--summary", metavar="FILE", help="write the counts and counters as JSON here at the end")
+    s.add_argument("--drain-s", type=float, default=DRAIN_S,
+                   help=f"after a stop signal, empty the queue for at most this long; the rest is dropped and "
+                        f"counted (default {DRAIN_S:g} s)")
     s.add_argument("--json", action="store_true")
     add_serve_args(s)
     add_zenoh_args(s, building=False)

@@ -32,6 +32,8 @@ ROOT = "cotwin"
 SITE_BUILDING = "_site"
 #: most buildings a site-wide receiver (the recorder) takes when it is not told which [-]
 MAX_BUILDINGS = 256
+#: after SIGINT/SIGTERM, how long the recorder goes on emptying its queue before it drops the rest [s]
+DRAIN_S = 2.0
 #: kinds whose key is exactly cotwin/<site>/<building>/<kind>
 KINDS = ("measurement", "forecast", "estimate", "command", "truth", "config")
 #: kinds followed by a role: cotwin/<site>/<building>/<kind>/<role>

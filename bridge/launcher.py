@@ -374,7 +374,7 @@ def start_helpers(mesh: Mesh, *, site: str, buildings: list[str], record: Path |
         scen += ["--model", str(Path(model).resolve())]
     if record is not None:
         ls, cn = mesh.endpoints()
-        argv = ["record", "--out", str(record), "--buildings", ",".join(buildings),
+        argv = ["record", "--out", str(record), "--buildings", ",".join(buildings), "--drain-s", str(RUN_DRAIN_S),
                 "--summary", str(log_dir / "summary-recorder.json")] + (serve.argv() if serve else [])
         zargs = mesh.argv(ls, cn, site, None)
         procs.append(Proc("recorder", None, argv + zargs, log_dir, verbose))
@@ -409,6 +409,11 @@ def watch_startup(helpers: list[Proc], mains: list[Proc], started, reported: set
         if rc not in (None, 0) and p.name not in reported and not started():
             reported.add(p.name)
             raise RuntimeError(f"{p.name} exited with {rc} before the run started:\n{p.log_tail()}")
+
+
+#: how long the run's own recorder may empty its queue after the run (its messages are the run's, so
+#: worth the wait; a recorder's own default, for a site's traffic, is 2 s); within stop_helpers' 60 s [s]
+RUN_DRAIN_S = 30.0
 
 
 def stop_helpers(helpers: list[Proc], recorder: bool = True) -> dict[str, int | None]:
@@ -597,6 +602,7 @@ def run(opts: RunOptions) -> dict:
         if rec_summary.exists():
             rec = json.loads(rec_summary.read_text())
             result["recorder"] = {k: rec.get(k) for k in ("messages", "dropped", "dropped_at_exit", "counters")}
+            result["recording_complete"] = not rec.get("dropped_at_exit")
         failed = {k: rc for k, rc in rcs.items() if rc not in (0, None)}
         if failed:
             result["failed_processes"] = failed
@@ -687,6 +693,10 @@ def format_run(result: dict) -> str:
         lines.append(f"start-up {t['startup_s']:.1f} s, loop {t['loop_s']:.1f} s, total {t['total_s']:.1f} s")
     if result.get("recording"):
         lines.append(f"recording: {result['recording']}")
+        lost = (result.get("recorder") or {}).get("dropped_at_exit") or 0
+        if lost:
+            lines.append(f"the recording is incomplete: {lost} message(s) still queued when the recorder stopped "
+                         "were dropped (counted in its summary)")
     if result.get("live"):
         lines.append(f"live view: {result['live']['native']}")
     if result.get("logs"):

@@ -48,7 +48,7 @@ from twin.kpi import band_violation_integral_kh, band_violation_k
 from . import blueprint as bp
 from .blueprint import BARS, PLOT2D, ROLE, SCALARS, STATE, TEXT, E, Logged
 from .events import LANES, BuildingEvents, Event, State
-from .keys import MAX_BUILDINGS, SITE_BUILDING, Keys, check_id, parse_key
+from .keys import DRAIN_S, MAX_BUILDINGS, SITE_BUILDING, Keys, check_id, parse_key
 from .messages import ConfigMsg, MessageError, decode
 from .session import PLANT_ROLES, NodeBase, SlotGuard
 
@@ -723,8 +723,6 @@ def compact(path: Path, timeout_s: float = 120.0) -> bool:
 
 #: slots a stream may jump ahead before the building's config says how many slots a day holds [slots]
 DEFAULT_WINDOW = 96
-#: after SIGINT/SIGTERM, how long the recorder goes on emptying its queue before it drops the rest [s]
-DRAIN_S = 2.0
 #: how long a building's messages wait for its config (then they are recorded unchecked against the run) [s]
 CONFIG_WAIT_S = 30.0
 #: most messages of one building held while its config is asked for [-]

@@ -150,3 +150,15 @@ def test_compare_commands_by_hand():
     v = compare_commands(old, new)
     assert v == {"compared": 3, "equal": 1, "max_abs_diff": pytest.approx(0.3), "missing": [3], "same_source": 2,
                  "equal_same_source": 1, "source_differs": [2]}
+
+
+def test_a_run_whose_recorder_dropped_messages_at_exit_says_so():
+    from bridge.launcher import format_run
+
+    result = {"scenario": "kolkata-summer", "controller": "rule", "estimator": "kalman", "days": 1,
+              "dates": ["2024-05-20"], "seed": 0, "complete": True, "recording": "r.rrd",
+              "buildings": {"b1": {"slots": 48, "fallback_slots": [], "latency_ms": {}}},
+              "recorder": {"messages": 300, "dropped": 0, "dropped_at_exit": 7}}
+    assert "the recording is incomplete: 7 message(s)" in format_run(result)
+    result["recorder"]["dropped_at_exit"] = 0
+    assert "incomplete" not in format_run(result)
