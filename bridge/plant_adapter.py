@@ -47,6 +47,7 @@ import numpy as np
 
 from controllers.rule import RuleBasedController
 from twin.forecast import Forecaster
+from twin.grid import energy_cost_rs
 from twin.interface import Setpoints
 from twin.scenario import Scenario, load_scenario
 from twin.sim import run_dates
@@ -57,7 +58,7 @@ from .devices.base import DeviceServer, PointError, Transport
 from .messages import LastSlot, Measurement, encode, header_for
 from .pointmap import MapPoint, PointMap
 from .session import NodeBase
-from .twin_node import CommandSlot, _drain, config_message, take_commands
+from .twin_node import CommandSlot, _drain, config_message, serve_config, take_commands
 
 __all__ = ["AdapterOptions", "PointIO", "run_plant", "make_transports", "make_servers", "measurement_values",
            "MEASUREMENT_METERS"]
@@ -463,17 +464,23 @@ class _Plant(CommandSlot):
         """The slot's import cost, export revenue, fuel cost and their sum from the meters and the site's
         tariff (as the twin computes them); a part without its meter is left out, and then the sum."""
         h = self.slot_s / 3600.0
+        fuel_price = self.scenario.params.diesel.fuel_price_rs_per_l
+
+        def cost(import_kw=0.0, export_kw=0.0, fuel_l=0.0):  # the twin's one definition (twin.grid)
+            return float(energy_cost_rs(import_kw, export_kw, fuel_l, prev["price"], prev["sell"], fuel_price, h))
+
         out = {}
-        if meters.get("grid_import_kw") is not None:
-            out["import_cost_rs"] = meters["grid_import_kw"] * h * prev["price"]
-        if meters.get("grid_export_kw") is not None:
-            out["export_revenue_rs"] = meters["grid_export_kw"] * h * prev["sell"]
-        if meters.get("dg_fuel_l") is not None:
-            out["fuel_cost_rs"] = meters["dg_fuel_l"] * self.scenario.params.diesel.fuel_price_rs_per_l
-        elif meters.get("dg_kw") == 0.0:
-            out["fuel_cost_rs"] = 0.0
+        imp, exp, fuel = meters.get("grid_import_kw"), meters.get("grid_export_kw"), meters.get("dg_fuel_l")
+        if fuel is None and meters.get("dg_kw") == 0.0:
+            fuel = 0.0
+        if imp is not None:
+            out["import_cost_rs"] = cost(import_kw=imp)
+        if exp is not None:
+            out["export_revenue_rs"] = -cost(export_kw=exp)
+        if fuel is not None:
+            out["fuel_cost_rs"] = cost(fuel_l=fuel)
         if len(out) == 3:
-            out["cost_rs"] = out["import_cost_rs"] - out["export_revenue_rs"] + out["fuel_cost_rs"]
+            out["cost_rs"] = cost(imp, exp, fuel)
         return out
 
     def _mean(self, signal: str) -> float | None:
@@ -660,13 +667,7 @@ def run_plant(opts: AdapterOptions, pm: PointMap, *, site: str, building: str = 
         cfg = encode(config_message(plant.scenario, plant.header(0), plant.dates, plant.horizon, opts.clock,
                                     with_building=False))
 
-        def answer(query):
-            try:
-                query.reply(keys.config, cfg)
-            except Exception as e:  # noqa: BLE001 - a failed reply must not hurt the adapter
-                log.warning("plant: config reply failed: %s", e)
-
-        queryable = node.session.declare_queryable(keys.config, answer)
+        queryable = serve_config(node, cfg)
         if opts.wait_for:
             missing = node.wait_for(opts.wait_for, opts.start_timeout_s)
             if missing:

@@ -109,6 +109,20 @@ def config_message(sc: Scenario, header: dict, dates, horizon: int, clock: str,
                      dates=[d.isoformat() for d in dates], horizon=int(horizon), tables=tables, clock=clock)
 
 
+def serve_config(node, payload: bytes):
+    """Declare the building's ``config`` queryable answering ``payload`` (an encoded :class:`ConfigMsg`); a
+    failed reply is logged, never raised into the plant's process. Returns the queryable."""
+    key, role = node.keys.config, node.role
+
+    def answer(query):
+        try:
+            query.reply(key, payload)
+        except Exception as e:  # noqa: BLE001 - a failed reply must not hurt the plant
+            log.warning("%s: config reply failed: %s", role, e)
+
+    return node.session.declare_queryable(key, answer)
+
+
 def scenario_from_config(cfg: ConfigMsg, model: str | None = None) -> Scenario:
     """Rebuild the twin's scenario from its config answer: from the tables alone, opening no file (a
     ``building.file`` in them is refused). A config that carries no building model needs ``model`` (a
@@ -294,14 +308,7 @@ class _Twin(CommandSlot):
         node.declare(keys.forecast, keys.truth, keys.measurement, keys.diagnostics(node.role))
         cfg = encode(config_message(self.scenario, self.header(0), self.dates, self.horizon, opts.clock,
                                     with_building=opts.publish_building))
-
-        def answer(query):
-            try:
-                query.reply(keys.config, cfg)
-            except Exception as e:  # noqa: BLE001 - a failed reply must not hurt the twin
-                log.warning("twin: config reply failed: %s", e)
-
-        self.queryable = node.session.declare_queryable(keys.config, answer)
+        self.queryable = serve_config(node, cfg)
         node.extra_diagnostics = {"fallback_slots": 0, "stale_commands": 0}
 
     def begin_slot(self) -> None:
