@@ -107,6 +107,9 @@ def test_a_lockstep_day_through_modbus_gives_the_plain_runs_kpis(controller, sim
     # the adapter's slot costs (metered import and export at the site's tariff) add up to the twin's own cost
     costs = [m.last_slot.cost_rs for m in w.measurements.values() if m.last_slot is not None]
     assert len(costs) == 48 and sum(costs) == pytest.approx(d["kpis"]["cost_rs"], rel=1e-5)
+    for part in ("import_cost_rs", "export_revenue_rs"):  # and so do its parts
+        got = sum(getattr(m.last_slot, part) for m in w.measurements.values() if m.last_slot is not None)
+        assert got == pytest.approx(d["kpis"][part], rel=1e-4, abs=0.01), part
     # the commands were given back at the end: the inverter and genset to their relinquish value (0)
     assert d["final_commands"]["command.battery_kw"] == 0.0 and d["final_commands"]["command.dg_kw"] == 0.0
     assert s["relinquished"] == 1
