@@ -4,8 +4,9 @@
    loopback, multicast scouting off) of the scenario; its KPIs and its receivers' counters are the
    reference. A peer watches it and keeps every message as a template.
 2. **Fuzzed run**: the same run with one more peer (the fuzzer: every process connects to its endpoint),
-   which fires ``--payloads`` payloads while the run goes on, paced by the run's progress (all of them
-   before the last slot; at most ``--rate`` a second). What it sends (each payload one of these):
+   which fires ``--payloads`` payloads while the run goes on, paced by the run's progress (none in its
+   last quarter, so that each reaches its receivers while they run; at most ``--rate`` a second). What it
+   sends (each payload one of these):
 
    - *field mutations* (structure-aware): a real message of that key (from the clean run) with one field
      anywhere in it (header, body, nested ``last_slot``, a row of a matrix, a diagnostics entry) replaced
@@ -326,12 +327,14 @@ class Fuzzer:
             log.debug("fuzz: config reply failed: %s", e)
 
     def run(self) -> None:
-        """Fire all payloads, paced by the run's progress (all of them by 80 % of its slots) and ``rate``;
-        nothing after slot ``slots - 4`` (the receivers must still be reading what it sends)."""
+        """Fire all payloads, paced by the run's progress (all of them by 65 % of its slots) and ``rate``;
+        nothing from 75 % of its slots on: the receivers must still be running when the last one arrives (a
+        lockstep slot lasts ~10 ms; four slots of margin were too few on a loaded machine, where one payload
+        of ~2,000 reached the twin after its closing count)."""
         total = 0
         t0 = None
         last_report = time.perf_counter()
-        stop_at = max(self.slots - 4, 1)
+        stop_at = max(self.slots - max(4, self.slots // 4), 1)
         while total < self.n and not self.stop.is_set():
             k = self.live.slot
             if k < 1:
@@ -341,7 +344,7 @@ class Fuzzer:
                 t0 = time.perf_counter()
             if k >= stop_at:
                 break
-            target = min(self.n, int(self.n * (k + 1) / (0.8 * self.slots)) + 100)
+            target = min(self.n, int(self.n * (k + 1) / (0.65 * self.slots)) + 100)
             by_rate = int((time.perf_counter() - t0) * self.rate) + 100
             burst = min(target, by_rate) - total
             if burst <= 0:

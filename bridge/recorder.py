@@ -769,6 +769,7 @@ def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", live:
     node.stop.install()
     accepted: set[str] = set(buildings or [])
     guards: dict[str, SlotGuard] = {}
+    same_slot: dict[tuple[str, str], set[bytes]] = {}  # per building and stream, the payloads taken in its last slot
     asks: queue.Queue = queue.Queue()
     stats = {"unknown_buildings": 0, "dropped_at_exit": 0}
     refused_names: set[str] = set()
@@ -850,9 +851,19 @@ def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", live:
         if msg is None:
             recorder.rejected_payload(item.key, item.payload, node.counters.last_error.get(info.label, "invalid"))
             return
-        if node.admit(guards[info.building], info.label, msg, lead=info.kind == "measurement",
-                      same_ok=info.kind == "diagnostics") is None:
+        verdict = node.admit(guards[info.building], info.label, msg, lead=info.kind == "measurement",
+                             same_ok=info.kind == "diagnostics")
+        if verdict is None:
             return
+        # a process may say several diagnostics in one slot (hence "same" is taken), but a byte-for-byte copy of
+        # one taken in this slot is a replay: counted, not recorded twice
+        seen = same_slot.setdefault((info.building, info.label), set())
+        if verdict != "same" or len(seen) >= 256:  # bounded: a flood of distinct ones in one slot is recorded
+            seen.clear()
+        elif item.payload in seen:
+            node.counters.ignore(info.label, "replayed", node.role, f"slot {msg.slot}: a copy of one recorded")
+            return
+        seen.add(item.payload)
         recorder.message(item.key, item.payload, msg)
 
     def release(building: str, until: float | None = None) -> None:

@@ -31,7 +31,7 @@ def test_2000_payloads_at_every_key_crash_nothing_are_all_counted_and_change_no_
                                  days=1, seed=0, rate=3000.0, timeout=30.0, clock="lockstep",
                                  speed=1.0))
     assert r["crashed"] == {} and r["complete"], (r["crashed"], r["exit_codes"])
-    # a fast run may end before all are out: the fuzzer stops 4 slots before the end of a lockstep day that
+    # a fast run may end before all are out: the fuzzer stops at 75 % of a lockstep day that
     # lasts 1-2 s (750 sent in a fresh clone on 2026-12-15, once the twin's forecasts got faster)
     assert r["payloads_sent"] >= 500, r["payloads_sent"]
     assert set(r["classes"]) >= {"field", "replayed", "stale", "future", "key", "garbage"}, r["classes"]
@@ -40,8 +40,10 @@ def test_2000_payloads_at_every_key_crash_nothing_are_all_counted_and_change_no_
     for row in r["rows"]:
         assert row["delivered"] == row["sent"], row  # every one met its receiver ...
         # ... and was counted; a replay may overtake the plant's own copy on another link (the same bytes: the
-        # copy is recorded, the original counted as the replay): a few over, never under
-        assert row["sent"] <= row["counted"] <= row["sent"] + max(2, row["sent"] // 50), row
+        # copy is recorded, the original counted as the replay), and a copy of slot k that reaches a lagging
+        # recorder before the plant's slot k-1 makes both originals count (230 counted of 224 commands sent
+        # once, with three CPU burners on two cores): a few over, never under
+        assert row["sent"] <= row["counted"] <= row["sent"] + max(2, row["sent"] // 20), row
     assert r["counted_pct"] == 100.0
     assert max(r["kpi_dev_pct"].values()) == 0.0, r["kpi_dev_pct"]   # nothing the fuzzer said was applied
     assert r["fallback_slots"]["fuzzed"] == r["fallback_slots"]["clean"] == 0

@@ -214,14 +214,15 @@ def test_replayed_stale_and_far_future_slots_reset_nothing_silence_nothing_and_a
 
     ep = loopback_endpoint()
     first: dict[str, bytes] = {}
-    sent = {"replayed_0": 0, "duplicate": 0, "future": 0}
+    sent = {"replayed_0": 0, "duplicate": 0, "future": 0, "diagnostics_copied": 0}
+    diagnostics: set[bytes] = set()
     todo: queue.Queue = queue.Queue()
     with zenoh.open(zenoh_config([ep], [])) as session:
         def on(sample):
             todo.put((str(sample.key_expr), sample.payload.to_bytes()))
 
         subs = [session.declare_subscriber(f"cotwin/kolkata/b1/{k}", on, allowed_origin=zenoh.Locality.REMOTE)
-                for k in ("measurement", "forecast")]
+                for k in ("measurement", "forecast", "diagnostics/twin")]
         stop = threading.Event()
 
         def attack():
@@ -230,12 +231,17 @@ def test_replayed_stale_and_far_future_slots_reset_nothing_silence_nothing_and_a
                     key, payload = todo.get(timeout=0.2)
                 except queue.Empty:
                     continue
+                block = zenoh.CongestionControl.BLOCK    # none lost on the way
+                if "/diagnostics/" in key:                # a process's diagnostics, said again byte for byte
+                    diagnostics.add(payload)
+                    session.put(key, payload, congestion_control=block)
+                    sent["diagnostics_copied"] += 1
+                    continue
                 obj = json.loads(payload)
                 kind, k = key.rsplit("/", 1)[-1], obj["slot"]
                 first.setdefault(kind, payload)
                 if k < 3 or obj.get("final"):
                     continue
-                block = zenoh.CongestionControl.BLOCK    # none lost on the way
                 session.put(key, first[kind], congestion_control=block)  # slot 0 again, mid-run
                 session.put(key, payload, congestion_control=block)      # this slot again
                 sent["replayed_0"] += 1
@@ -275,6 +281,11 @@ def test_replayed_stale_and_far_future_slots_reset_nothing_silence_nothing_and_a
         assert why.get("future", 0) >= sent["future"], why
     rec = inspect_messages(tmp_path / "attack.rrd")
     assert rec["cotwin/kolkata/b1/measurement"] == 97 and rec["cotwin/kolkata/b1/forecast"] == 96, rec
+    # each of the twin's diagnostics recorded once, its copy counted as a replay
+    assert sent["diagnostics_copied"] > 90 and rec["cotwin/kolkata/b1/diagnostics/twin"] == len(diagnostics), \
+        (sent, rec)
+    assert r["recorder"]["counters"]["ignored"].get("diagnostics/twin", 0) >= sent["diagnostics_copied"], \
+        r["recorder"]["counters"]
 
 
 def inspect_messages(path) -> dict:
