@@ -25,7 +25,8 @@ def _summary_public(s: dict) -> dict:
 def cmd_train(args) -> int:
     over = {"num_envs": args.num_envs, "task_layout": args.layout, "task_features": args.features,
             "task_reward": args.reward, "task_comfort_weight_rs_per_kh": args.comfort_weight,
-            "validation": False if args.no_validation else None, "buildings": args.buildings}
+            "validation": False if args.no_validation else None, "buildings": args.buildings,
+            "seasons": tuple(filter(None, args.seasons.split(","))) if args.seasons else None}
     from controllers.runs import run_train  # torch: imported by the training command only, not by every process
 
     s = run_train(args.agent, args.scenario, args.episodes, args.seed, args.out, args.preset, args.algo,
@@ -37,7 +38,9 @@ def cmd_train(args) -> int:
         from controllers.drl import CHECKPOINTS
         from controllers.runs import ship_checkpoint
 
-        dest = CHECKPOINTS / "family" / args.agent if args.buildings else None  # the family-trained ones apart
+        # the family-trained ones apart; over several seasons, apart again
+        dest = (CHECKPOINTS / ("family-seasons" if args.seasons else "family") / args.agent) if args.buildings \
+            else None
         pub["shipped"] = str(ship_checkpoint(args.out, args.agent, args.scenario, pub, dest=dest))
     if args.json:
         print(json.dumps(pub, default=str))
@@ -172,6 +175,11 @@ def add_subcommands(sub, add_controller_args) -> None:
                    help="domain randomisation: each episode on a building of the family's training members, the "
                         "actor selected on its validation members (twin/family.py); --ship then writes "
                         "controllers/checkpoints/family/<agent>/")
+    s.add_argument("--seasons", metavar="S1,S2,...",
+                   help="with --buildings train: draw the family around each of these scenarios' plants too "
+                        "(e.g. kolkata-summer,kolkata-monsoon,kolkata-winter,kolkata-outage): episodes on each "
+                        "season's training days, selection on each one's validation days; --ship writes "
+                        "controllers/checkpoints/family-seasons/<agent>/")
     s.add_argument("--ship", action="store_true",
                    help="copy the selected checkpoint into controllers/checkpoints/<scenario>/<agent>/ with its KPIs")
     s.add_argument("--json", action="store_true", help="print one JSON object")

@@ -30,7 +30,16 @@ import torch.nn.functional as F
 from twin.tasks import STATE_VERSION, TaskConfig
 
 from .replay_buffer import OUNoise, ReplayBuffer
-from .runs import RunFolder, evaluate_actor, evaluate_buildings, make_envs, score, seed_everything, validation_buildings
+from .runs import (
+    RunFolder,
+    evaluate_actor,
+    evaluate_buildings,
+    make_envs,
+    score,
+    seed_everything,
+    training_buildings,
+    validation_buildings,
+)
 
 ALGORITHM = "ddpg"
 
@@ -84,12 +93,17 @@ class Hyperparameters:
     buildings: str | None = None
     """Domain randomisation: ``train`` draws each episode's building from the building family's training
     members and selects the actor on its validation members (``twin/family.py``); None: the scenario's plant."""
+    seasons: tuple[str, ...] = ()
+    """With ``buildings="train"``: scenarios (seasons, outages) whose plant the family is drawn around, the
+    members' episodes on each season's own days; selected on each season's validation days (empty: the
+    scenario's season only)."""
     task: TaskConfig = field(default_factory=TaskConfig)
     """The environment's task options: observation, action map and reward (twin/tasks.py)."""
 
     def __post_init__(self) -> None:
         if isinstance(self.task, dict):
             self.task = TaskConfig(**self.task)
+        self.seasons = tuple(self.seasons or ())
         if self.norm not in ("batch", "layer", "none"):
             raise ValueError(f"hyperparameters.norm must be batch, layer or none, got {self.norm!r}")
         for name in ("episodes", "num_envs", "hidden", "batch_size", "buffer_size", "eval_every"):
@@ -177,8 +191,9 @@ def train(hp: Hyperparameters, out: str | None = None, *, agent: str = "ddpg", p
     sc = load_scenario(hp.scenario)
     val_dates = list(sc.validation_days) if hp.validation else []
     task_cfg = dataclasses.replace(hp.task, shaping_gamma=hp.gamma)  # the shaping uses the agent's discount
-    envs = make_envs(hp.scenario, hp.num_envs, task_cfg, empc_factory, buildings=hp.buildings)
-    val_buildings = validation_buildings(sc, hp.buildings)
+    envs = make_envs(hp.scenario, hp.num_envs, task_cfg, empc_factory,
+                     buildings=training_buildings(sc, hp.buildings, hp.seasons))
+    val_buildings = validation_buildings(sc, hp.buildings, hp.seasons)
     obs_shape, act_shape = envs.single_observation_space.shape, envs.single_action_space.shape
     B, A = hp.num_envs, obs_shape[0] if len(obs_shape) == 2 else 1  # agents sharing the policy per building
     obs_dim, act_dim = obs_shape[-1], act_shape[-1]
@@ -247,7 +262,8 @@ def train(hp: Hyperparameters, out: str | None = None, *, agent: str = "ddpg", p
             if val_dates and (episode >= next_eval or episode >= hp.episodes):
                 next_eval += hp.eval_every
                 t_eval = run.wall_s()
-                kpis = evaluate_buildings(actor, task_cfg, val_buildings, val_dates, seed=hp.seed, name=agent,
+                kpis = evaluate_buildings(actor, task_cfg, val_buildings, None if hp.seasons else val_dates,
+                                          seed=hp.seed, name=agent,
                                           empc_factory=empc_factory)
                 s = score(kpis, task_cfg.comfort_weight_rs_per_kh)
                 row = {"episode": episode, "env_steps": env_steps, "wall_s": run.wall_s(),
@@ -298,7 +314,9 @@ def train(hp: Hyperparameters, out: str | None = None, *, agent: str = "ddpg", p
                "train_s": run.wall_s() - eval_s, "eval_s": eval_s,
                "env_steps_per_s": env_steps / (run.wall_s() - eval_s),
                "selected_episode": best["episode"] or episode,
-               "validation_kpis": best["kpis"], "validation_dates": [d.isoformat() for d in val_dates]}
+               "validation_kpis": best["kpis"],
+               "validation_dates": [d.isoformat() for d in val_dates] if not hp.seasons else
+               {b.name: [d.isoformat() for d in b.validation_days] for b in val_buildings}}
     if test_days is None or test_days > 0:
         dates = list(sc.test_days)[: test_days or None]
         kpis, _ = evaluate_actor(actor, task_cfg, sc, dates, seed=hp.seed, name=agent, empc_factory=empc_factory)

@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["make_envs", "evaluate_actor", "evaluate_buildings", "validation_buildings", "RunFolder", "score",
+__all__ = ["make_envs", "evaluate_actor", "evaluate_buildings", "training_buildings", "validation_buildings",
+           "RunFolder", "score",
            "seed_everything"]
 
 #: the environment id the trainers learn through (its ``scenario`` option selects the scenario)
@@ -72,24 +73,44 @@ def evaluate_actor(actor, task_cfg, scenario, dates, *, seed: int = 0, name: str
     return compute_kpis(traj), traj
 
 
-def validation_buildings(scenario, buildings: str | None) -> list:
-    """The buildings an actor is selected on: the scenario's plant, or with domain randomisation over the
-    building family (``buildings="train"``), the family's validation members (never trained on)."""
-    if buildings is None:
-        return [scenario]
+def _family_split(scenario, buildings: str | None, seasons, split: str) -> list:
+    from twin.family import split_members
+    from twin.scenario import load_scenario
+
     if buildings != "train":
         raise ValueError(f"hyperparameters.buildings must be None or 'train' (the family's training members), "
                          f"got {buildings!r}")
-    from twin.family import split_members
+    plants = [load_scenario(s) if isinstance(s, str) else s for s in seasons] if seasons else [scenario]
+    return [m for sc in plants for m in split_members(sc, split)]
 
-    return split_members(scenario, "validation")
+
+def training_buildings(scenario, buildings: str | None, seasons=()):
+    """The environment's ``buildings`` option for a trainer: None (the scenario's plant), ``"train"`` (the
+    family's training members around it) or, with ``seasons`` (scenario names: summer, monsoon, winter,
+    outage, ...), the family's training members around each season's plant: the same buildings, each season's
+    own training days, weather, tariff and outages."""
+    if buildings is None:
+        if seasons:
+            raise ValueError(f"hyperparameters.seasons {list(seasons)} needs buildings='train' (the family)")
+        return None
+    return buildings if not seasons else _family_split(scenario, buildings, seasons, "train")
 
 
-def evaluate_buildings(actor, task_cfg, scenarios, dates, *, seed: int = 0, name: str = "ddpg", empc_factory=None):
-    """The KPIs of :func:`evaluate_actor` on ``dates`` averaged over ``scenarios`` (the buildings an actor is
-    selected on); one scenario: its KPIs."""
-    runs = [evaluate_actor(actor, task_cfg, sc, dates, seed=seed, name=name, empc_factory=empc_factory)[0]
-            for sc in scenarios]
+def validation_buildings(scenario, buildings: str | None, seasons=()) -> list:
+    """The buildings an actor is selected on: the scenario's plant, or with domain randomisation over the
+    building family (``buildings="train"``), the family's validation members (never trained on), around
+    each of ``seasons``' plants if given (each evaluated on its season's validation days)."""
+    if buildings is None:
+        return training_buildings(scenario, buildings, seasons) or [scenario]
+    return _family_split(scenario, buildings, seasons, "validation")
+
+
+def evaluate_buildings(actor, task_cfg, scenarios, dates=None, *, seed: int = 0, name: str = "ddpg",
+                       empc_factory=None):
+    """The KPIs of :func:`evaluate_actor` on ``dates`` (None: each scenario's own validation days) averaged
+    over ``scenarios`` (the buildings an actor is selected on); one scenario: its KPIs."""
+    runs = [evaluate_actor(actor, task_cfg, sc, list(sc.validation_days) if dates is None else dates, seed=seed,
+                           name=name, empc_factory=empc_factory)[0] for sc in scenarios]
     if len(runs) == 1:
         return runs[0]
     return {k: (float(np.mean([r[k] for r in runs])) if isinstance(v, (int, float)) and not isinstance(v, bool)
@@ -312,7 +333,8 @@ def run_train(agent: str = "ddpg", scenario: str = "kolkata-summer", episodes: i
         module = algo
     alg = importlib.import_module(f"{__package__}.{module}")
     over = {f"task_{k}": v for k, v in task_fields.items()}
-    if outage_reserve_default(scenario):  # the outage reserve is the task wherever outages are announced
+    if any(outage_reserve_default(s) for s in (scenario, *(overrides.get("seasons") or ()))):
+        # the outage reserve is the task wherever outages are announced
         over["task_outage_reserve"] = True
     over.update({k: v for k, v in overrides.items() if v is not None})
     if episodes is not None:

@@ -182,3 +182,82 @@ def test_family_training_is_deterministic_and_selects_on_the_validation_members(
     own = evaluate_actor(a["actor"], cfg, sc, sc.validation_days, seed=3)[0]["total_cost_rs"]
     assert_allclose(a["validation_kpis"]["total_cost_rs"], np.mean(per), rtol=1e-12)
     assert abs(own - np.mean(per)) > 1.0
+
+
+SHORT_OUTAGE_TOML = """name = "short-outage"
+extends = "kolkata-outage"
+[days]
+train = { start = "2024-04-06", end = "2024-04-10" }
+validation = 1
+test = { start = "2024-05-20", end = "2024-05-20" }
+"""
+
+
+def _member_index(name: str) -> int:
+    return int(name.rpartition(".")[2])
+
+
+def test_seasons_draw_the_same_family_around_each_seasons_plant_on_its_own_days(short):
+    """``seasons``: the family's training members around each season's plant (the same buildings, that
+    season's days and outages), selected on each one's validation members on its own validation days."""
+    from controllers import runs
+
+    outage = scenario_from_dict({**load_scenario("kolkata-outage").raw,
+                                 "days": {"train": {"start": "2024-04-06", "end": "2024-04-10"}, "validation": 1,
+                                          "test": {"start": "2024-05-20", "end": "2024-05-20"}}},
+                                name="short-outage", source=short.source)
+    pool = runs.training_buildings(short, "train", (short, outage))
+    n = len(FAMILY_SPLITS["train"])
+    assert len(pool) == 2 * n
+    assert [m.name.partition("@")[0] for m in pool] == ["short"] * n + ["short-outage"] * n
+    for a, b in zip(pool[:n], pool[n:], strict=True):  # the same building in each season
+        assert _member_index(a.name) == _member_index(b.name)
+        assert a.raw["family"]["factors"] == b.raw["family"]["factors"]
+        assert a.train_days == short.train_days and b.train_days == outage.train_days
+        assert not a.outages and b.outages
+    env = runs.make_envs(short, 2, TaskConfig(), buildings=pool)
+    assert {tuple(bl.days) for bl in env.unwrapped.core.buildings} == {short.train_days, outage.train_days}
+    assert runs.training_buildings(short, "train") == "train" and runs.training_buildings(short, None) is None
+    with pytest.raises(ValueError, match="seasons"):
+        runs.training_buildings(short, None, (short, outage))
+
+    val = runs.validation_buildings(short, "train", (short, outage))
+    assert [(_member_index(m.name), m.validation_days) for m in val] == \
+        [(i, sc.validation_days) for sc in (short, outage) for i in FAMILY_SPLITS["validation"]]
+    seen = []
+
+    def fake(actor, task_cfg, sc, dates, **kw):  # each building on its own season's validation days
+        seen.append((sc.name, tuple(dates)))
+        return {"total_cost_rs": float(dates[0].month * 100 + dates[0].day + _member_index(sc.name))}, None
+
+    import unittest.mock
+
+    with unittest.mock.patch.object(runs, "evaluate_actor", fake):
+        kpis = runs.evaluate_buildings(None, TaskConfig(), val)
+    assert seen == [(m.name, m.validation_days) for m in val]
+    assert_allclose(kpis["total_cost_rs"], np.mean([m.validation_days[0].month * 100 + m.validation_days[0].day
+                                                    + _member_index(m.name) for m in val]))
+
+
+@pytest.mark.slow
+def test_a_tiny_training_over_seasons_has_the_outage_reserve_and_selects_over_every_season(tmp_path):
+    from controllers.runs import evaluate_actor, run_train
+
+    (tmp_path / "short.toml").write_text(SHORT_TOML)
+    (tmp_path / "short-outage.toml").write_text(SHORT_OUTAGE_TOML)
+    seasons = (str(tmp_path / "short.toml"), str(tmp_path / "short-outage.toml"))
+    a = run_train("ddpg", seasons[0], episodes=2, seed=3, out=str(tmp_path / "a"), test_days=0, num_envs=2,
+                  learning_starts=64, batch_size=32, hidden=32, validation=True, eval_every=2, updates_per_step=1,
+                  buildings="train", seasons=seasons)
+    hp = json.loads((tmp_path / "a" / "hyperparameters.json").read_text())
+    assert hp["seasons"] == list(seasons)
+    assert hp["task"]["outage_reserve"] is True  # one season announces outages
+    cfg = TaskConfig(**json.loads((tmp_path / "a" / "config.json").read_text())["task"])
+    per = []
+    for path in seasons:
+        sc = load_scenario(path)
+        per += [evaluate_actor(a["actor"], cfg, m, sc.validation_days, seed=3)[0]["total_cost_rs"]
+                for m in split_members(sc, "validation")]
+    assert_allclose(a["validation_kpis"]["total_cost_rs"], np.mean(per), rtol=1e-12)
+    assert sorted(a["validation_dates"]) == sorted(m.name for p in seasons
+                                                   for m in split_members(load_scenario(p), "validation"))
