@@ -20,6 +20,11 @@ kolkata-summer's plant), on the same test days, in one run:
 Usage::
 
     nice -n 10 python benchmarks/bench_generalise.py [--days 12] [--workers 2] [--kf] [--json] [--out R.json]
+    python benchmarks/bench_generalise.py --season kolkata-outage --no-calibration   # another season's plant
+
+``--season``: the held-out buildings drawn around another season's plant (monsoon, winter, outage) on that
+season's test days, with the MPC matched and wrong and the learners (the ``family+seasons`` ones trained
+over all four seasons: ``cotwin train --buildings train --seasons ...``).
 
 Prints the table (total cost [Rs] / tdis [K h] per building and the mean), the ratio of the best learner
 to the calibrated MPC against the issue's aim (<= 1.1), then one JSON line whose keys carry units.
@@ -42,6 +47,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 ROOT = Path(__file__).resolve().parents[1]
 CALIBRATION_SCENARIO = ROOT / "examples" / "calibration-summer.toml"
 FAMILY_CHECKPOINTS = ROOT / "controllers" / "checkpoints" / "family"
+FAMILY_SEASONS_CHECKPOINTS = ROOT / "controllers" / "checkpoints" / "family-seasons"
+#: the season whose plant the held-out buildings are drawn around and whose test days they run (--season)
+SEASON = os.environ.get("COTWIN_BENCH_SEASON", "kolkata-summer")
 #: the issue's aim: the best learner's total cost over the calibrated MPC's, on held-out buildings
 AIM_RATIO = 1.1
 MPC_COLUMNS = ("MPC matched", "MPC wrong", "MPC calibrated", "MPC calibrated + KF")
@@ -50,9 +58,10 @@ MPC_COLUMNS = ("MPC matched", "MPC wrong", "MPC calibrated", "MPC calibrated + K
 def learner_columns() -> dict[str, tuple[str, str | None]]:
     """column -> (agent, checkpoint folder or None for the shipped kolkata-summer one)."""
     cols = {"ddpg (summer)": ("ddpg", None), "td3 (summer)": ("td3", None)}
-    for agent in ("ddpg", "td3"):
-        if (FAMILY_CHECKPOINTS / agent / "actor.pt").exists():
-            cols[f"{agent} (family)"] = (agent, str(FAMILY_CHECKPOINTS / agent))
+    for folder, tag in ((FAMILY_CHECKPOINTS, "family"), (FAMILY_SEASONS_CHECKPOINTS, "family+seasons")):
+        for agent in ("ddpg", "td3"):
+            if (folder / agent / "actor.pt").exists():
+                cols[f"{agent} ({tag})"] = (agent, str(folder / agent))
     return cols
 
 
@@ -74,9 +83,9 @@ def members(index):
     from twin.scenario import load_scenario
 
     if index == "default":
-        return load_scenario("kolkata-summer"), load_scenario(str(CALIBRATION_SCENARIO))
+        return load_scenario(SEASON), load_scenario(str(CALIBRATION_SCENARIO))
 
-    return (family_member(load_scenario("kolkata-summer"), FAMILY_SEED, index),
+    return (family_member(load_scenario(SEASON), FAMILY_SEED, index),
             family_member(load_scenario(str(CALIBRATION_SCENARIO)), FAMILY_SEED, index))
 
 
@@ -208,9 +217,17 @@ def main(argv=None) -> int:
                                      "seeded data give the same files): use them instead of calibrating again")
     ap.add_argument("--learners-only", action="store_true",
                     help="only the learners' columns (no MPC, no recording): a learner shipped after a full run")
+    ap.add_argument("--season", default="kolkata-summer",
+                    help="the scenario whose plant the held-out buildings are drawn around and whose test days "
+                         "they run (kolkata-monsoon, kolkata-winter, kolkata-outage: with --no-calibration, the "
+                         "calibration data being kolkata-summer's April weeks)")
     ap.add_argument("--out", help="write the results JSON here")
     ap.add_argument("--json", action="store_true", help="only the JSON line")
     args = ap.parse_args(argv)
+    global SEASON
+    SEASON = os.environ["COTWIN_BENCH_SEASON"] = args.season  # the pool's workers are spawned with it
+    if args.season != "kolkata-summer" and not (args.no_calibration or args.learners_only):
+        ap.error(f"--season {args.season} needs --no-calibration (the calibration data are kolkata-summer's)")
     t_start = time.perf_counter()
     held = list(family_split("held-out"))[: args.buildings]
     folder = Path(tempfile.mkdtemp(prefix="bench_generalise-"))
@@ -279,7 +296,7 @@ def main(argv=None) -> int:
                     for i in held}
     if not args.json:
         print(f"\nbench_generalise: {len(held)} held-out buildings of the family (members {held}), "
-              f"{args.days} kolkata-summer test day(s) each; total cost [Rs] / tdis [K h]")
+              f"{args.days} {SEASON} test day(s) each; total cost [Rs] / tdis [K h]")
         w = max(16, max(len(c) for c in cols) + 2)
         print(f"{'building':<10}" + "".join(f"{c:>{w}}" for c in cols))
         for i in held:
@@ -291,7 +308,7 @@ def main(argv=None) -> int:
             r = results["default"]
             print(f"{'default':<10}" + "".join(f"{r[c]['total_cost_rs']:>{w - 8},.0f} / {r[c]['tdis_kh']:5.2f}"
                                                if c in r else f"{'-':>{w}}" for c in cols)
-                  + "   (kolkata-summer's own plant: no wrong model to tell, not in the mean)")
+                  + f"   ({SEASON}'s own plant: no wrong model to tell, not in the mean)")
         if ref == best:
             print("\n(no MPC column in this run: no ratio to the calibrated MPC)")
         print(f"\nbest learner on the mean: {best}, {ratio:.3f} x the {ref}'s total cost (aim <= {AIM_RATIO}: "
@@ -304,7 +321,8 @@ def main(argv=None) -> int:
             print(f"  calibration of building {i}: C {ce:.1%}  UA {ue:.1%}  24 h RMSE max "
                   f"{max(cal['validation']['day_rmse_c']):.3f} K  ({cal['record_s']:.0f} s making the data, "
                   f"{cal['elapsed_s']:.1f} s calibration)")
-    line = {"days": args.days, "held_out_members": held, "calibration_source": args.calibration_source,
+    line = {"season": SEASON, "days": args.days, "held_out_members": held,
+            "calibration_source": args.calibration_source,
             "best_learner": best, "reference": ref,
             "best_learner_over_reference_ratio": ratio, "aim_ratio": AIM_RATIO}
     for c in cols:
