@@ -83,7 +83,9 @@ class EnvPolicy(Controller):
         """The task's context of one building from what a controller sees."""
         return Context(np.asarray(observation.zone_temperature_c, float)[None, :], np.array([observation.soc]),
                        np.array([observation.hvac_kw]), self.task.exogenous(observation, forecast)[None, :],
-                       lambda b: (observation, forecast))
+                       lambda b: (observation, forecast),
+                       None if observation.zone_humidity_kg_kg is None else
+                       np.asarray(observation.zone_humidity_kg_kg, float)[None, :])
 
     def act(self, observation: Observation, forecast: Forecast) -> Setpoints:
         ctx = self.context(observation, forecast)

@@ -5,11 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from twin.dispatch import generator_rule_kw
+from twin.dispatch import expected_hvac_kw, forecast_now, generator_rule_kw
 from twin.forecast import Forecast
-from twin.hvac import hvac_power_kw, outdoor_air_share
 from twin.interface import Observation, Setpoints
-from twin.moisture import coil_latent_kw, default_zone_humidity_kg_kg
 
 from .base import Controller
 
@@ -66,15 +64,9 @@ class RuleBasedController(Controller):
 
         bt = p.battery
         # the HVAC power these airflows draw at the zones' temperatures and humidity now (the HVAC model)
-        vent = 0.0 if forecast.ventilation_kg_s is None else float(forecast.ventilation_kg_s[0])
-        latent = 0.0
-        if p.moisture is not None and forecast.outdoor_humidity_kg_kg is not None:
-            w = (default_zone_humidity_kg_kg(t, p.moisture) if observation.zone_humidity_kg_kg is None
-                 else np.asarray(observation.zone_humidity_kg_kg, float))
-            share = outdoor_air_share(flow.sum(), vent, p.hvac)
-            latent = coil_latent_kw(w, flow, forecast.outdoor_humidity_kg_kg[0], share, p.hvac, p.moisture)
-        fan, chiller = hvac_power_kw(t, flow, observation.outdoor_temperature_c, p.hvac, vent, latent)
-        net = forecast.non_hvac_kw[0] + float(fan + chiller) - forecast.pv_kw[0]
+        hvac = expected_hvac_kw(t, flow, observation.outdoor_temperature_c, p, *forecast_now(forecast),
+                                observation.zone_humidity_kg_kg)
+        net = forecast.non_hvac_kw[0] + float(hvac) - forecast.pv_kw[0]
         prices = forecast.price_rs_per_kwh[: p.slots_per_day]
         cheap = np.quantile(prices, self.cheap_quantile)
         dear = np.quantile(prices, self.dear_quantile)

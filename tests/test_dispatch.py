@@ -28,3 +28,53 @@ def test_generator_rule_by_hand(params):
         o = Obs()
         o.soc, o.grid_available = float(soc[b]), bool(grid[b])
         assert dg_rule(o, None, params, float(net[b])) == got[b]
+
+
+def test_the_supervisors_hvac_estimate_is_the_plants_hvac_power_with_ventilation_and_latent_load():
+    """expected_hvac_kw at the slot's start against what the plant draws over the slot at the same airflows,
+    humid summer afternoons: within 3 % (the sensible-only estimate misses the ventilation air and the coil's
+    latent load: 31 % low here)."""
+    from twin.dispatch import expected_hvac_kw
+    from twin.plant import Command, PlantState, step_slot
+    from twin.scenario import load_scenario
+    from twin.world import World
+
+    sc = load_scenario("kolkata-summer")
+    world = World(sc)
+    flow = sc.params.hvac.flow_hi[None] * 0.6
+    state = PlantState(np.full((1, 7), 25.0), np.array([0.5]), np.zeros(1))
+    for slot in (20, 26, 30):
+        inp = world.slot_inputs([sc.test_days[0]], [slot])
+        _, res = step_slot(sc.params, state, Command(flow, np.zeros(1), np.zeros(1)), inp)
+        drawn = float(res.hvac_fan_kw[0] + res.hvac_chiller_kw[0])
+        est = expected_hvac_kw(state.zone_temperature_c, flow, inp.outdoor_c[:, 0], sc.params,
+                               inp.ventilation_kg_s[:, 0], inp.outdoor_humidity_kg_kg[:, 0])
+        assert abs(float(est[0]) - drawn) < 0.03 * drawn, (slot, float(est[0]), drawn)
+        assert res.coil_latent_kw[0] > 5.0  # a humid afternoon: the latent load is a real share
+
+
+def test_the_learners_generator_carries_the_net_load_the_plant_draws_when_it_spares_the_battery():
+    """Islanded at a low SOC with a long outage ahead, the action map's generator command is the whole net
+    load; against what the plant then serves (HVAC + other load - PV) it is within 3 %. (With the
+    sensible-only HVAC estimate the learners had until 2026-12-15, 2-3 kW short.)"""
+    import dataclasses
+
+    from twin.env import MicrogridVectorEnv
+    from twin.plant import Command, step_slot
+
+    env = MicrogridVectorEnv(1, "kolkata-outage", split="test", outage_reserve=True)
+    env.reset(seed=0, options={"date": "2024-05-22"})
+    core = env.core
+    zero = np.zeros((1,) + env.single_action_space.shape)
+    while core.slot < 31:  # 15:30, the grid out since 15:00
+        env.step(zero)
+    bd = core.buildings[0]
+    inp = bd.world.slot_inputs(core.dates(), [core.slot])
+    assert not inp.grid_available.any()
+    core.state = dataclasses.replace(core.state, soc=np.array([0.2]))
+    ctx = core._context(core.dates(), core.slot, core.ctx.hvac_kw)
+    flow, bat, dg = bd.task.setpoints(zero, ctx)
+    _, res = step_slot(bd.params, core.state, Command(flow, bat, dg), inp)
+    net = float(res.hvac_kw[0] + res.non_hvac_kw[0] - res.pv_used_kw[0])
+    assert dg[0] >= bd.params.diesel.min_kw and res.unserved_kw[0] == 0.0
+    assert abs(dg[0] - net) < 0.03 * net, (float(dg[0]), net)

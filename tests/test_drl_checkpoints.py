@@ -41,8 +41,16 @@ def test_shipped_checkpoint_is_the_one_its_record_describes(folder: Path):
     sc = load_scenario(rec["scenario"])
     assert rec["validation"]["dates"] == [d.isoformat() for d in sc.validation_days]
     assert rec["test"]["dates"] == [d.isoformat() for d in sc.test_days]
-    assert rec["training"]["validation_dates"] in ([], rec["validation"]["dates"])
     cfg = json.loads((folder / "config.json").read_text())
+    if cfg["hyperparameters"].get("seasons"):  # selected over the family around each season, on its own days
+        from controllers.runs import validation_buildings
+
+        hp = cfg["hyperparameters"]
+        assert rec["training"]["validation_dates"] == {
+            b.name: [d.isoformat() for d in b.validation_days]
+            for b in validation_buildings(sc, hp["buildings"], hp["seasons"])}
+    else:
+        assert rec["training"]["validation_dates"] in ([], rec["validation"]["dates"])
     assert cfg["state_version"] == 5 and cfg["hyperparameters"]["scenario"] == rec["scenario"]
 
 

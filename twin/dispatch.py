@@ -11,8 +11,51 @@ from __future__ import annotations
 import numpy as np
 
 from .battery import _power_for_delta_kw, feasible_power_kw, stored_energy_kwh
+from .hvac import hvac_power_kw, outdoor_air_share
+from .moisture import coil_latent_kw, default_zone_humidity_kg_kg
 
-__all__ = ["generator_rule_kw", "GENERATOR_SOC_ON", "outage_reserve_soc", "reserve_power_kw"]
+__all__ = ["generator_rule_kw", "GENERATOR_SOC_ON", "outage_reserve_soc", "reserve_power_kw", "expected_hvac_kw",
+           "forecast_now"]
+
+def expected_hvac_kw(temperature_c, flow_kg_s, outdoor_c, params, ventilation_kg_s=None, outdoor_humidity_kg_kg=None,
+                     zone_humidity_kg_kg=None) -> np.ndarray:
+    """The HVAC's electrical power [kW] that airflows will draw, as a supervisor estimates it from what it
+    sees: the plant's HVAC model (:func:`twin.hvac.hvac_power_kw`) at the zones' temperatures now, with the
+    forecast's ventilation need and, for a plant with a moisture model and a humidity forecast, the coil's
+    latent load at the zones' humidity (measured, else the model's default at their temperatures).
+    The net load the generator rule is given by the rule controller and by the learners' action maps.
+
+    Parameters
+    ----------
+    temperature_c, flow_kg_s : arrays (..., n)
+        Zone temperatures now [C] and supply airflows [kg/s].
+    outdoor_c : array (...)
+        Outdoor temperature now. [C]
+    params : PlantParams
+    ventilation_kg_s, outdoor_humidity_kg_kg : arrays (...), optional
+        The forecast's first values (None: none forecast). [kg/s], [kg/kg]
+    zone_humidity_kg_kg : array (..., n), optional
+        Measured zone humidity ratios. [kg/kg]
+    """
+    t = np.asarray(temperature_c, float)
+    flow = np.asarray(flow_kg_s, float)
+    vent = 0.0 if ventilation_kg_s is None else np.asarray(ventilation_kg_s, float)
+    latent = 0.0
+    if params.moisture is not None and outdoor_humidity_kg_kg is not None:
+        w = default_zone_humidity_kg_kg(t, params.moisture) if zone_humidity_kg_kg is None else \
+            np.asarray(zone_humidity_kg_kg, float)
+        share = outdoor_air_share(flow.sum(axis=-1), vent, params.hvac)
+        latent = coil_latent_kw(w, flow, outdoor_humidity_kg_kg, share, params.hvac, params.moisture)
+    fan, chiller = hvac_power_kw(t, flow, outdoor_c, params.hvac, vent, latent)
+    return fan + chiller
+
+
+def forecast_now(fc) -> tuple:
+    """(ventilation need [kg/s], outdoor humidity [kg/kg]) of a forecast's first slot, for
+    :func:`expected_hvac_kw`; None where the forecast has none."""
+    return (None if fc.ventilation_kg_s is None else float(fc.ventilation_kg_s[0]),
+            None if fc.outdoor_humidity_kg_kg is None else float(fc.outdoor_humidity_kg_kg[0]))
+
 
 #: SOC below which the rule spares the battery and runs the set for the whole net load [-]
 GENERATOR_SOC_ON = 0.3

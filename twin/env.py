@@ -214,7 +214,8 @@ class EnvCore:
             return (observation_of(bd.world, bd.params, dates[b], slot, st, b, last),
                     bd.forecaster.forecast(dates[b], slot, self.horizon))
 
-        return Context(st.zone_temperature_c, st.soc, hvac_kw, self._exo_rows(dates, slot), views)
+        return Context(st.zone_temperature_c, st.soc, hvac_kw, self._exo_rows(dates, slot), views,
+                       st.zone_humidity_kg_kg)
 
     # ---- episodes ----
     def valid_starts(self) -> list[dt.date]:
@@ -328,7 +329,8 @@ class EnvCore:
 def _rows(ctx: Context, rows: np.ndarray) -> Context:
     """The context of some environments of a batch (their row ``b`` is the batch's ``rows[b]``)."""
     views = None if ctx.views is None else (lambda b: ctx.views(int(rows[b])))
-    return Context(ctx.temperature_c[rows], ctx.soc[rows], np.asarray(ctx.hvac_kw)[rows], ctx.exo[rows], views)
+    return Context(ctx.temperature_c[rows], ctx.soc[rows], np.asarray(ctx.hvac_kw)[rows], ctx.exo[rows], views,
+                   None if ctx.humidity_kg_kg is None else ctx.humidity_kg_kg[rows])
 
 
 def _result_rows(res: SlotResult, rows: np.ndarray) -> SlotResult:

@@ -51,9 +51,8 @@ import numpy as np
 
 from .battery import deliverable_kwh
 from .diesel import marginal_fuel_cost_rs_per_kwh
-from .dispatch import generator_rule_kw, outage_reserve_soc, reserve_power_kw
+from .dispatch import expected_hvac_kw, forecast_now, generator_rule_kw, outage_reserve_soc, reserve_power_kw
 from .forecast import Forecast
-from .hvac import hvac_power_kw
 from .interface import Observation
 from .kpi import band_violation_k
 from .params import slots_in
@@ -366,6 +365,7 @@ class Context:
     hvac_kw: np.ndarray                # (B,) HVAC power of the last slot (0 at the start of a run) [kW]
     exo: np.ndarray                    # (B, E) exogenous values (Task.exogenous)
     views: Callable | None = None      # b -> (Observation, Forecast): the eMPC of Combo needs them
+    humidity_kg_kg: np.ndarray | None = None  # (B, n) zone humidity ratios now (None: not measured) [kg/kg]
 
 
 class Task:
@@ -425,8 +425,10 @@ class Task:
         lo, hi = next_band(fc)
         s = np.array([obs.price_rs_per_kwh, obs.outdoor_temperature_c, obs.comfort_lower_c, obs.comfort_upper_c,
                       lo, hi, fc.non_hvac_kw[0], fc.pv_kw[0], float(obs.grid_available), obs.time_of_day_h])
+        vent, w_out = forecast_now(fc)  # what the generator rule's HVAC estimate needs (expected_hvac_kw)
+        hvac = [0.0 if vent is None else vent, -1.0 if w_out is None else w_out]  # -1: no humidity forecast
         return np.concatenate([s, np.asarray(fc.gains_kw[0], float), price_outlook(fc), weather_values(obs, fc),
-                               time_values(obs, fc), outage_outlook(fc)])
+                               time_values(obs, fc), hvac, outage_outlook(fc)])
 
     def _exo_parts(self, exo: np.ndarray):
         """(scalars by name, gains (B, n), outlook (B, 32), weather (B, 7), time (B, 7))."""
@@ -435,6 +437,12 @@ class Task:
         b = a + _N_OUTLOOK
         c = b + _N_WEATHER
         return exo[:, :ns], exo[:, ns:a], exo[:, a:b], exo[:, b:c], exo[:, c:c + _N_TIME]
+
+    def _hvac_exo(self, exo: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """(ventilation need (B,) [kg/s], outdoor humidity (B,) [kg/kg] or None where not forecast)."""
+        e = len(_S) + self.n + _N_OUTLOOK + _N_WEATHER + _N_TIME
+        w_out = exo[:, e + 1]
+        return exo[:, e], (None if (w_out < 0).any() else w_out)
 
     def _outage(self, ctx: Context) -> tuple[np.ndarray, np.ndarray]:
         """(slots until the next announced outage (B,), its forecast energy need at the bus (B,) [kWh]) with
@@ -494,8 +502,9 @@ class Task:
         grid = s[:, _IX["grid"]] > 0.5
         if grid.all():
             return np.zeros(len(grid))
-        fan, ch = hvac_power_kw(ctx.temperature_c, flow, s[:, _IX["outdoor"]], self.params.hvac)
-        net = s[:, _IX["non_hvac"]] + fan + ch - s[:, _IX["pv"]]
+        hvac = expected_hvac_kw(ctx.temperature_c, flow, s[:, _IX["outdoor"]], self.params, *self._hvac_exo(s),
+                                ctx.humidity_kg_kg)
+        net = s[:, _IX["non_hvac"]] + hvac - s[:, _IX["pv"]]
         need = self._outage(ctx)[1] if self.cfg.outage_reserve else None
         return generator_rule_kw(ctx.soc, grid, net, self.params, need_kwh=need)
 
