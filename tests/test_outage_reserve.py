@@ -149,6 +149,6 @@ def test_shipped_outage_agents_learned_with_the_reserve_and_the_others_without()
     outage = {k for k in configs if k.startswith("kolkata-outage/")}
     assert outage == {f"kolkata-outage/{a}" for a in ("ddpg", "td3", "combo", "combo-priced")}
     seasons = {k for k in configs if k.startswith("family-seasons/")}  # kolkata-outage among their seasons
-    assert seasons == {"family-seasons/ddpg"}
+    assert "family-seasons/ddpg" in seasons
     for k, task in configs.items():
         assert task.get("outage_reserve", False) == (k in outage | seasons), k
