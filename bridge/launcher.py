@@ -412,8 +412,9 @@ def watch_startup(helpers: list[Proc], mains: list[Proc], started, reported: set
 
 
 #: how long the run's own recorder may empty its queue after the run (its messages are the run's, so
-#: worth the wait; a recorder's own default, for a site's traffic, is 2 s); within stop_helpers' 60 s [s]
-RUN_DRAIN_S = 30.0
+#: worth the wait: a recorder starved of CPU on a loaded machine was 3,900 messages behind at the end of a
+#: 21-day lockstep run, and 30 s lost them; a recorder's own default, for a site's traffic, is 2 s) [s]
+RUN_DRAIN_S = 600.0
 
 
 def stop_helpers(helpers: list[Proc], recorder: bool = True) -> dict[str, int | None]:
@@ -423,7 +424,7 @@ def stop_helpers(helpers: list[Proc], recorder: bool = True) -> dict[str, int | 
     recorders = [p for p in helpers if p.role == "recorder"]
     if recorders and recorder:
         time.sleep(0.3)
-        rcs.update(stop_processes(recorders, timeout=60))
+        rcs.update(stop_processes(recorders, timeout=RUN_DRAIN_S + 30))
     return rcs
 
 
@@ -612,7 +613,7 @@ def run(opts: RunOptions) -> dict:
         if linger:
             _linger(opts, live, result, notify)
             recorders = [p for p in helpers if p.role == "recorder"]
-            rcs.update(stop_processes(recorders, timeout=60))
+            rcs.update(stop_processes(recorders, timeout=RUN_DRAIN_S + 30))
             failed = {k: rc for k, rc in rcs.items() if rc not in (0, None)}
             if failed:
                 result["failed_processes"] = failed

@@ -899,9 +899,15 @@ def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", live:
         try:
             while True:
                 if node.stop:
-                    t_stop = t_stop or time.perf_counter()
-                    if (not len(node.inbox) and not held) or time.perf_counter() - t_stop > drain_s:
+                    now = time.perf_counter()
+                    if t_stop is None:
+                        t_stop = t_said = now
+                    if (not len(node.inbox) and not held) or now - t_stop > drain_s:
                         break
+                    if now - t_said > 10:  # a long drain says how it goes
+                        t_said = now
+                        log.warning("record: stopping; %d message(s) still to record (%.0f s of %.0f s to drain)",
+                                    len(node.inbox) + sum(map(len, held.values())), now - t_stop, drain_s)
                 for b in list(held):  # a building's held messages go on once its config is in (or will not come)
                     if f"cotwin/{site}/{b}" in recorder.runs or node.stop or \
                             time.monotonic() - held_since[b] > config_wait_s:
