@@ -3,7 +3,9 @@ controller, which the learning tasks' action maps (``twin/tasks.py``) also apply
 written once (``controllers/rule.py`` and the environment both call :func:`generator_rule_kw`), and the
 outage reserve: a floor under the battery's SOC that rises ahead of an announced outage so that the battery
 holds the energy the outage is forecast to need (:func:`outage_reserve_soc`, :func:`reserve_power_kw`).
-Both read announced outages only (the forecast), never the outage as it will happen.
+Both read announced outages only (the forecast), never the outage as it will happen. The net load the
+generator rule is given comes from one estimate of the HVAC's power, :func:`expected_hvac_kw`, for the rule
+controller and the action maps alike.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from .moisture import coil_latent_kw, default_zone_humidity_kg_kg
 
 __all__ = ["generator_rule_kw", "GENERATOR_SOC_ON", "outage_reserve_soc", "reserve_power_kw", "expected_hvac_kw",
            "forecast_now"]
+
 
 def expected_hvac_kw(temperature_c, flow_kg_s, outdoor_c, params, ventilation_kg_s=None, outdoor_humidity_kg_kg=None,
                      zone_humidity_kg_kg=None) -> np.ndarray:
