@@ -56,8 +56,15 @@ MPC_COLUMNS = ("MPC matched", "MPC wrong", "MPC calibrated", "MPC calibrated + K
 
 
 def learner_columns() -> dict[str, tuple[str, str | None]]:
-    """column -> (agent, checkpoint folder or None for the shipped kolkata-summer one)."""
-    cols = {"ddpg (summer)": ("ddpg", None), "td3 (summer)": ("td3", None)}
+    """column -> (agent, checkpoint folder). Named, never the controller's default: that one follows the
+    scenario's name, which a family member's is not (a member of kolkata-outage would get the summer agent,
+    the default building the outage one)."""
+    shipped = FAMILY_CHECKPOINTS.parent
+    cols = {f"{a} (summer)": (a, str(shipped / "kolkata-summer" / a)) for a in ("ddpg", "td3")}
+    if SEASON != "kolkata-summer":  # the season's own agents, trained on the default building's days of it
+        for a in ("ddpg", "td3"):  # model-free (combo-priced's eMPC would be told each building)
+            if (shipped / SEASON / a / "actor.pt").exists():
+                cols[f"{a} ({SEASON.removeprefix('kolkata-')})"] = (a, str(shipped / SEASON / a))
     for folder, tag in ((FAMILY_CHECKPOINTS, "family"), (FAMILY_SEASONS_CHECKPOINTS, "family+seasons")):
         for agent in ("ddpg", "td3"):
             if (folder / agent / "actor.pt").exists():
