@@ -350,7 +350,8 @@ def next_band(fc: Forecast) -> tuple[float, float]:
     return float(fc.comfort_lower_c[k]), float(fc.comfort_upper_c[k])
 
 
-# layout of the exogenous vector: scalars, then the zones' gains, outlook, weather, time
+# layout of the exogenous vector: scalars, then the zones' gains, outlook, weather, time, the generator rule's two
+# HVAC inputs (ventilation need, outdoor humidity; not observed) and the outage outlook (read from the end)
 _S = ("price", "outdoor", "band_lo", "band_hi", "next_lo", "next_hi", "non_hvac", "pv", "grid", "hour")
 _IX = {k: i for i, k in enumerate(_S)}
 _N_OUTLOOK, _N_WEATHER, _N_TIME = 8 + PRICE_HOURS, 7, 7
