@@ -84,8 +84,11 @@ class Templates:
         self.by_label: dict[str, collections.deque] = collections.defaultdict(lambda: collections.deque(maxlen=keep))
         self.lock = threading.Lock()
         self.slot = -1
+        self.seen: collections.Counter = collections.Counter()  # the real messages met, by key label
 
     def add(self, label: str, payload: bytes) -> None:
+        with self.lock:
+            self.seen[label] += 1
         try:
             obj = json.loads(payload)
         except (ValueError, RecursionError):
@@ -208,11 +211,11 @@ def garbage(rng, template: bytes | None) -> bytes:
     return json.dumps([1, 2, 3] * int(rng.integers(1, 50))).encode()
 
 
-def refused(payload: bytes, kind: str, n_zones: int, slots: int, horizon: int) -> bool:
+def refused(payload: bytes, kind: str, n_zones: int, slots: int, horizon: int, site: str = SITE) -> bool:
     """Whether the protocol refuses ``payload`` on a ``kind`` key of this building (decode fails)."""
     from bridge.messages import Context, MessageError, decode
 
-    ctx = Context(n_zones=n_zones, horizon=horizon, slots=slots, site=SITE, building=BUILDING)
+    ctx = Context(n_zones=n_zones, horizon=horizon, slots=slots, site=site, building=BUILDING)
     try:
         decode(payload, kind=kind.split("/")[0], context=ctx, explain=False)
     except MessageError:
@@ -230,8 +233,9 @@ class Fuzzer:
     """Generates and fires payloads at the run's keys from one Zenoh peer; counts what it sent per key."""
 
     def __init__(self, session, clean: Templates, live: Templates, n: int, slots: int, n_zones: int, horizon: int,
-                 rate: float, seed: int):
+                 rate: float, seed: int, site: str = SITE):
         self.session = session
+        self.site = site
         self.clean, self.live = clean, live
         self.n, self.slots, self.n_zones, self.horizon = n, slots, n_zones, horizon
         self.rate = rate
@@ -241,7 +245,7 @@ class Fuzzer:
         self.stayed_valid = 0
         self.replies = 0
         self.stop = threading.Event()
-        self.prefix = f"cotwin/{SITE}/{BUILDING}"
+        self.prefix = f"cotwin/{site}/{BUILDING}"
         self.done_at_slot: int | None = None
         self.firing_s = 0.0
         import zenoh
@@ -264,7 +268,7 @@ class Fuzzer:
             payload, obj = self._template(label)
             for _ in range(20):
                 p = mutate_field(obj, rng)
-                if refused(p, label, self.n_zones, self.slots, self.horizon):
+                if refused(p, label, self.n_zones, self.slots, self.horizon, self.site):
                     self.classes["field"] += 1
                     return key, p
                 self.stayed_valid += 1
@@ -299,13 +303,13 @@ class Fuzzer:
             payload, obj = self._template(label, live_first=True)
             k = int(rng.integers(7))
             if k == 0:
-                return f"cotwin/{SITE}/*/command", self._template("command", True)[0]
+                return f"cotwin/{self.site}/*/command", self._template("command", True)[0]
             if k == 1:
                 return f"{self.prefix}/*", payload
             if k == 2:
                 o = dict(obj)
                 o["building"] = "b9"
-                return f"cotwin/{SITE}/b9/{label}", json.dumps(o).encode()
+                return f"cotwin/{self.site}/b9/{label}", json.dumps(o).encode()
             if k == 3:
                 return f"{self.prefix}/config", self.clean.latest("config")[0] if self.clean.latest("config") \
                     else payload
@@ -313,7 +317,7 @@ class Fuzzer:
                 return f"{self.prefix}/alive/twin", payload
             if k == 5:
                 return f"{self.prefix}/bogus", payload
-            return f"cotwin/{SITE}/**", payload
+            return f"cotwin/{self.site}/**", payload
         self.classes["garbage"] += 1
         return key, garbage(rng, self._template(label)[0])
 
@@ -403,9 +407,9 @@ def _n(c: dict, field: str, label: str) -> int:
     return int((c.get(field) or {}).get(label, 0))
 
 
-def account(sent: dict, clean: dict, fuzzed: dict) -> list[dict]:
+def account(sent: dict, clean: dict, fuzzed: dict, site: str = SITE) -> list[dict]:
     rows = []
-    for role, per in expected_counts(sent).items():
+    for role, per in expected_counts(sent, site).items():
         c0, c1 = clean.get(role, {}), fuzzed.get(role, {})
         for label, n in sorted(per.items()):
             delivered = _n(c1, "received", label) - _n(c0, "received", label)
@@ -425,7 +429,7 @@ def kpi_deviation(clean: dict, fuzzed: dict) -> dict[str, float]:
 
 
 # ---------------------------------------------------------------------------------------------
-def _watch(session, templates: Templates):
+def _watch(session, templates: Templates, site: str):
     def on(sample):
         from bridge.keys import parse_key
 
@@ -435,7 +439,33 @@ def _watch(session, templates: Templates):
 
     import zenoh
 
-    return session.declare_subscriber(f"cotwin/{SITE}/{BUILDING}/**", on, allowed_origin=zenoh.Locality.REMOTE)
+    return session.declare_subscriber(f"cotwin/{site}/{BUILDING}/**", on, allowed_origin=zenoh.Locality.REMOTE)
+
+
+class PeerCensus:
+    """Every Zenoh peer a session met during a run (sampled every 20 ms): a run of one building has the
+    launcher's session and its four processes; any more is a session of another run on this host that
+    joined this mesh (its messages on the same keys would then be counted here as the fuzzer's)."""
+
+    def __init__(self, session):
+        self.session = session
+        self.zids: set[str] = set()
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._sample, daemon=True, name="census")
+        self.thread.start()
+
+    def _sample(self) -> None:
+        while not self.stop.is_set():
+            try:
+                self.zids.update(str(z) for z in self.session.info.peers_zid())
+            except Exception:  # noqa: BLE001 - a closing session
+                return
+            self.stop.wait(0.02)
+
+    def close(self) -> int:
+        self.stop.set()
+        self.thread.join(2)
+        return len(self.zids)
 
 
 def _run(opts, fuzz_ep: str | None, templates: Templates, tmp: Path, tag: str) -> dict:
@@ -444,7 +474,7 @@ def _run(opts, fuzz_ep: str | None, templates: Templates, tmp: Path, tag: str) -
     from bridge.launcher import RunOptions, run
     from bridge.session import zenoh_config
 
-    ro = RunOptions(scenario=opts.scenario, controller=opts.controller, estimator=opts.estimator, days=opts.days,
+    ro = RunOptions(site=opts.site, scenario=opts.scenario, controller=opts.controller, estimator=opts.estimator, days=opts.days,
                     seed=opts.seed, record=str(tmp / f"{tag}.rrd"), log_dir=str(tmp / f"logs-{tag}"),
                     connect=[fuzz_ep] if fuzz_ep else [], timeout_s=opts.timeout, verbose=True, clock=opts.clock,
                     speed=opts.speed)
@@ -452,12 +482,12 @@ def _run(opts, fuzz_ep: str | None, templates: Templates, tmp: Path, tag: str) -
         ep = __import__("bridge.session", fromlist=["loopback_endpoint"]).loopback_endpoint()
         ro.connect = [ep]
         with zenoh.open(zenoh_config([ep], [])) as session:
-            sub = _watch(session, templates)
+            sub = _watch(session, templates, opts.site)
             cfg_done = threading.Event()
 
             def fetch_config():  # the twin's config answer, once it is up
                 while not cfg_done.is_set():
-                    for reply in session.get(f"cotwin/{SITE}/{BUILDING}/config", timeout=1.0):
+                    for reply in session.get(f"cotwin/{opts.site}/{BUILDING}/config", timeout=1.0):
                         if reply.ok is not None:
                             templates.add("config", reply.ok.payload.to_bytes())
                             cfg_done.set()
@@ -465,7 +495,9 @@ def _run(opts, fuzz_ep: str | None, templates: Templates, tmp: Path, tag: str) -
 
             th = threading.Thread(target=fetch_config, daemon=True)
             th.start()
+            census = PeerCensus(session)
             result = run(ro)
+            result["peers_met"] = census.close()
             cfg_done.set()
             sub.undeclare()
         return result
@@ -494,19 +526,21 @@ def fuzz(opts) -> dict:
     with zenoh.open(zenoh_config([ep], [])) as session:
         fz = Fuzzer(session, clean_t, live_t, opts.payloads, slots, sc.n_zones, len(
             json.loads(clean_t.latest("forecast")[0])["outdoor_c"]) if clean_t.latest("forecast") else 48,
-            opts.rate, opts.seed)
-        sub = _watch(session, live_t)
-        queryable = session.declare_queryable(f"cotwin/{SITE}/{BUILDING}/config", fz.answer)
+            opts.rate, opts.seed, opts.site)
+        sub = _watch(session, live_t, opts.site)
+        queryable = session.declare_queryable(f"cotwin/{opts.site}/{BUILDING}/config", fz.answer)
         thread = threading.Thread(target=fz.run, daemon=True, name="fuzzer")
         thread.start()
         t1 = time.perf_counter()
+        census = PeerCensus(session)
         fuzzed = _run(opts, ep, live_t, tmp, "fuzzed")
+        fuzzed["peers_met"] = census.close()
         t_fuzzed = time.perf_counter() - t1
         fz.stop.set()
         thread.join(10)
         queryable.undeclare()
         sub.undeclare()
-    rows = account(dict(fz.sent), counters_of(clean), counters_of(fuzzed))
+    rows = account(dict(fz.sent), counters_of(clean), counters_of(fuzzed), opts.site)
     exit_codes = fuzzed.get("exit_codes", {})
     crashed = {k: rc for k, rc in exit_codes.items() if rc not in (0, None)}
     sent_total = sum(fz.sent.values())
@@ -516,7 +550,7 @@ def fuzz(opts) -> dict:
     fb = len(fuzzed.get("buildings", {}).get(BUILDING, {}).get("fallback_slots", []))
     fb0 = len(clean.get("buildings", {}).get(BUILDING, {}).get("fallback_slots", []))
     return {
-        "scenario": opts.scenario, "controller": clean.get("controller"), "estimator": opts.estimator,
+        "site": opts.site, "scenario": opts.scenario, "controller": clean.get("controller"), "estimator": opts.estimator,
         "clock": opts.clock, "speed": opts.speed,
         "days": opts.days, "slots": slots, "payloads_asked": opts.payloads, "payloads_sent": sent_total,
         "stayed_valid_not_sent": fz.stayed_valid, "config_replies_sent": fz.replies, "classes": dict(fz.classes),
@@ -536,6 +570,9 @@ def fuzz(opts) -> dict:
                                        "config_reply"),
         "firing_s": fz.firing_s,
         "logs": str(tmp),
+        "counters_clean": counters_of(clean), "counters_fuzzed": counters_of(fuzzed),
+        "real_seen": {"clean": dict(clean_t.seen), "fuzzed": dict(live_t.seen)},
+        "peers_met": {"clean": clean.get("peers_met"), "fuzzed": fuzzed.get("peers_met")},
     }
 
 
@@ -585,6 +622,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--payloads", type=int, default=100_000, help="payloads to fire in the fuzzed run")
     p.add_argument("--scenario", default="kolkata-summer")
+    p.add_argument("--site", default=SITE, help="the run's site (a name of its own keeps other runs on this host "
+                                                "off its keys, should their links meet; docs/protocol.md)")
     p.add_argument("--controller", default="rule")
     p.add_argument("--estimator", default="kalman")
     p.add_argument("--days", type=int, default=1)

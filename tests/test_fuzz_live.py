@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 from argparse import Namespace
 from pathlib import Path
@@ -26,31 +27,29 @@ def test_expected_counts_follow_the_subscriptions_one_delivery_per_matching_subs
     assert e["recorder"] == {"measurement": 3 + 7, "invalid_key": 2 + 5, "truth": 1}
 
 
-@pytest.mark.skipif(not __import__("os").environ.get("COTWIN_FUZZ_LIVE"),
-                    reason="set COTWIN_FUZZ_LIVE=1: its delivery accounting is not yet stable under the suite's "
-                           "load (fresh-clone CI 2026-12-15: the twin's command row 16 delivered of 61 sent)")
 def test_2000_payloads_at_every_key_crash_nothing_are_all_counted_and_change_no_kpi():
+    # a site of its own: the suite runs other live tests beside this one, and two runs on one host join when
+    # a process retries an endpoint of its own run that another run took over (docs/protocol.md); their
+    # messages on the same keys were then counted here (a twin took 45 commands from another test's run)
+    site = f"fuzz{os.getpid()}"
     r = fuzz_live.fuzz(Namespace(payloads=2000, scenario="kolkata-summer", controller="rule", estimator="kalman",
-                                 days=1, seed=0, rate=3000.0, timeout=30.0, clock="lockstep",
-                                 speed=1.0))
+                                 days=1, seed=0, rate=3000.0, timeout=30.0, clock="lockstep", speed=1.0,
+                                 site=site))
     assert r["crashed"] == {} and r["complete"], (r["crashed"], r["exit_codes"])
     # a fast run may end before all are out: the fuzzer stops at 75 % of a lockstep day that
     # lasts 1-2 s (750 sent in a fresh clone on 2026-12-15, once the twin's forecasts got faster)
     assert r["payloads_sent"] >= 500, r["payloads_sent"]
     assert set(r["classes"]) >= {"field", "replayed", "stale", "future", "key", "garbage"}, r["classes"]
+    seen = {k: r[k] for k in ("peers_met", "real_seen", "dropped", "fuzz_stopped_at_slot")}
     receivers = {row["receiver"] for row in r["rows"]}
     assert receivers == {"twin", "estimator", "controller", "recorder"}
     for row in r["rows"]:
-        # every one met its receiver; except that a put on a key expression with wildcards (the twin's
-        # invalid_key row: cotwin/<site>/**, .../*/command, .../b1/*) was not delivered by Zenoh once in ~90,
-        # twice in CI (87 of 88, 91 of 92, the fuzzer long stopped; cause not established): at most 1 in 50
-        lost = 0 if row["label"] != "invalid_key" else max(1, row["sent"] // 50)
-        assert row["sent"] - lost <= row["delivered"] <= row["sent"], row
+        assert row["delivered"] == row["sent"], (row, seen)  # every one met its receiver
         # ... and what was delivered was counted; a replay may overtake the plant's own copy on another link
         # (the same bytes: the copy is recorded, the original counted as the replay), and a copy of slot k that
         # reaches a lagging recorder before the plant's slot k-1 makes both originals count (230 counted of 224
         # commands sent once, with three CPU burners on two cores): a few over, never under
-        assert row["delivered"] <= row["counted"] <= row["sent"] + max(2, row["sent"] // 20), row
+        assert row["delivered"] <= row["counted"] <= row["sent"] + max(2, row["sent"] // 20), (row, seen)
     assert r["counted_pct"] >= 99.0
     assert max(r["kpi_dev_pct"].values()) == 0.0, r["kpi_dev_pct"]   # nothing the fuzzer said was applied
     assert r["fallback_slots"]["fuzzed"] == r["fallback_slots"]["clean"] == 0
