@@ -217,9 +217,13 @@ def test_replayed_stale_and_far_future_slots_reset_nothing_silence_nothing_and_a
     sent = {"replayed_0": 0, "duplicate": 0, "future": 0, "diagnostics_copied": 0}
     diagnostics: set[bytes] = set()
     todo: queue.Queue = queue.Queue()
+    newest = [0]  # the newest slot the run has said, as it arrives (the attacker's queue may lag behind it)
     with zenoh.open(zenoh_config([ep], [])) as session:
         def on(sample):
-            todo.put((str(sample.key_expr), sample.payload.to_bytes()))
+            payload = sample.payload.to_bytes()
+            if str(sample.key_expr).endswith("/measurement"):
+                newest[0] = max(newest[0], json.loads(payload)["slot"])
+            todo.put((str(sample.key_expr), payload))
 
         subs = [session.declare_subscriber(f"cotwin/kolkata/b1/{k}", on, allowed_origin=zenoh.Locality.REMOTE)
                 for k in ("measurement", "forecast", "diagnostics/twin")]
@@ -246,8 +250,11 @@ def test_replayed_stale_and_far_future_slots_reset_nothing_silence_nothing_and_a
                 session.put(key, payload, congestion_control=block)      # this slot again
                 sent["replayed_0"] += 1
                 sent["duplicate"] += 1
-                if k + 60 < 96:                           # far ahead, yet within the run's 96 slots
-                    session.put(key, json.dumps(dict(obj, slot=k + 60)).encode(), congestion_control=block)
+                # far ahead of the run (60 slots, the receivers' window being 48), yet within its 96 slots: ahead of
+                # the newest slot, not of this message's, which a loaded attacker may take 12 slots late (then
+                # "60 ahead" was 48 ahead of the run, taken as a gap, and the run's own forecasts were stale)
+                if newest[0] + 60 < 96:
+                    session.put(key, json.dumps(dict(obj, slot=newest[0] + 60)).encode(), congestion_control=block)
                     sent["future"] += 1
 
         thread = threading.Thread(target=attack, daemon=True)
