@@ -48,23 +48,21 @@ ROOT = Path(__file__).resolve().parents[1]
 CALIBRATION_SCENARIO = ROOT / "examples" / "calibration-summer.toml"
 FAMILY_CHECKPOINTS = ROOT / "controllers" / "checkpoints" / "family"
 FAMILY_SEASONS_CHECKPOINTS = ROOT / "controllers" / "checkpoints" / "family-seasons"
-#: the season whose plant the held-out buildings are drawn around and whose test days they run (--season)
-SEASON = os.environ.get("COTWIN_BENCH_SEASON", "kolkata-summer")
 #: the issue's aim: the best learner's total cost over the calibrated MPC's, on held-out buildings
 AIM_RATIO = 1.1
 MPC_COLUMNS = ("MPC matched", "MPC wrong", "MPC calibrated", "MPC calibrated + KF")
 
 
-def learner_columns() -> dict[str, tuple[str, str | None]]:
+def learner_columns(season: str) -> dict[str, tuple[str, str | None]]:
     """column -> (agent, checkpoint folder). Named, never the controller's default: that one follows the
     scenario's name, which a family member's is not (a member of kolkata-outage would get the summer agent,
     the default building the outage one)."""
     shipped = FAMILY_CHECKPOINTS.parent
     cols = {f"{a} (summer)": (a, str(shipped / "kolkata-summer" / a)) for a in ("ddpg", "td3")}
-    if SEASON != "kolkata-summer":  # the season's own agents, trained on the default building's days of it
+    if season != "kolkata-summer":  # the season's own agents, trained on the default building's days of it
         for a in ("ddpg", "td3"):  # model-free (combo-priced's eMPC would be told each building)
-            if (shipped / SEASON / a / "actor.pt").exists():
-                cols[f"{a} ({SEASON.removeprefix('kolkata-')})"] = (a, str(shipped / SEASON / a))
+            if (shipped / season / a / "actor.pt").exists():
+                cols[f"{a} ({season.removeprefix('kolkata-')})"] = (a, str(shipped / season / a))
     for folder, tag in ((FAMILY_CHECKPOINTS, "family"), (FAMILY_SEASONS_CHECKPOINTS, "family+seasons")):
         for agent in ("ddpg", "td3"):
             if (folder / agent / "actor.pt").exists():
@@ -83,16 +81,17 @@ def wrong_model(member) -> dict:
     return {"building": default["building"], "hvac": default["hvac"], "internal_gains_scale": round(1.0 / f, 6)}
 
 
-def members(index):
-    """(the member of kolkata-summer, the same building under examples/calibration-summer.toml's sensors);
-    ``"default"``: kolkata-summer's own plant (the mismatch table's building)."""
+def members(index, season: str = "kolkata-summer"):
+    """(the member of ``season`` (the scenario whose plant the held-out buildings are drawn around and whose
+    test days they run), the same building under examples/calibration-summer.toml's sensors); ``"default"``:
+    the season's own plant (the mismatch table's building)."""
     from twin.family import FAMILY_SEED, family_member
     from twin.scenario import load_scenario
 
     if index == "default":
-        return load_scenario(SEASON), load_scenario(str(CALIBRATION_SCENARIO))
+        return load_scenario(season), load_scenario(str(CALIBRATION_SCENARIO))
 
-    return (family_member(load_scenario(SEASON), FAMILY_SEED, index),
+    return (family_member(load_scenario(season), FAMILY_SEED, index),
             family_member(load_scenario(str(CALIBRATION_SCENARIO)), FAMILY_SEED, index))
 
 
@@ -190,13 +189,13 @@ def model_errors(index: int, model: str) -> dict:
 
 
 def closed_loop(job: tuple) -> tuple:
-    """(index, column, model table / file / None, controller, options, days) -> (index, column, KPIs)."""
-    index, col, model, controller, options, days = job
+    """(index, column, model table / file / None, controller, options, days, season) -> (index, column, KPIs)."""
+    index, col, model, controller, options, days, season = job
     from controllers.base import make_controller
     from twin.kpi import compute_kpis
     from twin.sim import simulate
 
-    plant, _ = members(index)
+    plant, _ = members(index, season)
     sc = plant.with_model(model) if model is not None else plant
     t0 = time.perf_counter()
     traj = simulate(sc, make_controller(controller, **options), dates=sc.test_days[:days])
@@ -231,25 +230,24 @@ def main(argv=None) -> int:
     ap.add_argument("--out", help="write the results JSON here")
     ap.add_argument("--json", action="store_true", help="only the JSON line")
     args = ap.parse_args(argv)
-    global SEASON
-    SEASON = os.environ["COTWIN_BENCH_SEASON"] = args.season  # the pool's workers are spawned with it
     if args.season != "kolkata-summer" and not (args.no_calibration or args.learners_only):
         ap.error(f"--season {args.season} needs --no-calibration (the calibration data are kolkata-summer's)")
     t_start = time.perf_counter()
     held = list(family_split("held-out"))[: args.buildings]
     folder = Path(tempfile.mkdtemp(prefix="bench_generalise-"))
-    learners = learner_columns()
+    season = args.season
+    learners = learner_columns(season)
     jobs = []
     for i in held:
-        plant, _ = members(i)
+        plant, _ = members(i, season)
         if not args.learners_only:
-            jobs += [(i, "MPC matched", None, "mpc", {}, args.days),
-                     (i, "MPC wrong", wrong_model(plant), "mpc", {}, args.days)]
-        jobs += [(i, col, None, agent, {"checkpoint": ck} if ck else {}, args.days)
+            jobs += [(i, "MPC matched", None, "mpc", {}, args.days, season),
+                     (i, "MPC wrong", wrong_model(plant), "mpc", {}, args.days, season)]
+        jobs += [(i, col, None, agent, {"checkpoint": ck} if ck else {}, args.days, season)
                  for col, (agent, ck) in learners.items()]
     if not args.no_default:
-        jobs += [] if args.learners_only else [("default", "MPC matched", None, "mpc", {}, args.days)]
-        jobs += [("default", col, None, agent, {"checkpoint": ck} if ck else {}, args.days)
+        jobs += [] if args.learners_only else [("default", "MPC matched", None, "mpc", {}, args.days, season)]
+        jobs += [("default", col, None, agent, {"checkpoint": ck} if ck else {}, args.days, season)
                  for col, (agent, ck) in learners.items()]
     results: dict = {i: {} for i in held + ([] if args.no_default else ["default"])}
     calibrations: dict[int, dict] = {}
@@ -286,10 +284,10 @@ def main(argv=None) -> int:
             print(f"[{done}/{total}] building {i}: data in {cal['record_s']:.0f} s, calibrated in "
                   f"{cal['elapsed_s']:.1f} s, 24 h RMSE max {max(cal['validation']['day_rmse_c']):.3f} K",
                   file=sys.stderr, flush=True)
-            futs.append(ex.submit(closed_loop, (i, "MPC calibrated", model, "mpc", {}, args.days)))
+            futs.append(ex.submit(closed_loop, (i, "MPC calibrated", model, "mpc", {}, args.days, season)))
             if args.kf:
                 futs.append(ex.submit(closed_loop, (i, "MPC calibrated + KF", model, "mpc", {"observer": "kalman"},
-                                                    args.days)))
+                                                    args.days, season)))
         for f in cf.as_completed(futs):
             report(*f.result())
 
@@ -303,7 +301,7 @@ def main(argv=None) -> int:
                     for i in held}
     if not args.json:
         print(f"\nbench_generalise: {len(held)} held-out buildings of the family (members {held}), "
-              f"{args.days} {SEASON} test day(s) each; total cost [Rs] / tdis [K h]")
+              f"{args.days} {season} test day(s) each; total cost [Rs] / tdis [K h]")
         w = max(16, max(len(c) for c in cols) + 2)
         print(f"{'building':<10}" + "".join(f"{c:>{w}}" for c in cols))
         for i in held:
@@ -315,7 +313,7 @@ def main(argv=None) -> int:
             r = results["default"]
             print(f"{'default':<10}" + "".join(f"{r[c]['total_cost_rs']:>{w - 8},.0f} / {r[c]['tdis_kh']:5.2f}"
                                                if c in r else f"{'-':>{w}}" for c in cols)
-                  + f"   ({SEASON}'s own plant: no wrong model to tell, not in the mean)")
+                  + f"   ({season}'s own plant: no wrong model to tell, not in the mean)")
         if ref == best:
             print("\n(no MPC column in this run: no ratio to the calibrated MPC)")
         print(f"\nbest learner on the mean: {best}, {ratio:.3f} x the {ref}'s total cost (aim <= {AIM_RATIO}: "
@@ -328,7 +326,7 @@ def main(argv=None) -> int:
             print(f"  calibration of building {i}: C {ce:.1%}  UA {ue:.1%}  24 h RMSE max "
                   f"{max(cal['validation']['day_rmse_c']):.3f} K  ({cal['record_s']:.0f} s making the data, "
                   f"{cal['elapsed_s']:.1f} s calibration)")
-    line = {"season": SEASON, "days": args.days, "held_out_members": held,
+    line = {"season": season, "days": args.days, "held_out_members": held,
             "calibration_source": args.calibration_source,
             "best_learner": best, "reference": ref,
             "best_learner_over_reference_ratio": ratio, "aim_ratio": AIM_RATIO}

@@ -84,14 +84,18 @@ def _family_split(scenario, buildings: str | None, seasons, split: str) -> list:
     return [m for sc in plants for m in split_members(sc, split)]
 
 
+def _seasons_need_family(seasons) -> None:
+    if seasons:
+        raise ValueError(f"hyperparameters.seasons {list(seasons)} needs buildings='train' (the family)")
+
+
 def training_buildings(scenario, buildings: str | None, seasons=()):
     """The environment's ``buildings`` option for a trainer: None (the scenario's plant), ``"train"`` (the
     family's training members around it) or, with ``seasons`` (scenario names: summer, monsoon, winter,
     outage, ...), the family's training members around each season's plant: the same buildings, each season's
     own training days, weather, tariff and outages."""
     if buildings is None:
-        if seasons:
-            raise ValueError(f"hyperparameters.seasons {list(seasons)} needs buildings='train' (the family)")
+        _seasons_need_family(seasons)
         return None
     return buildings if not seasons else _family_split(scenario, buildings, seasons, "train")
 
@@ -101,7 +105,8 @@ def validation_buildings(scenario, buildings: str | None, seasons=()) -> list:
     building family (``buildings="train"``), the family's validation members (never trained on), around
     each of ``seasons``' plants if given (each evaluated on its season's validation days)."""
     if buildings is None:
-        return training_buildings(scenario, buildings, seasons) or [scenario]
+        _seasons_need_family(seasons)
+        return [scenario]
     return _family_split(scenario, buildings, seasons, "validation")
 
 

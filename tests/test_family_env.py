@@ -220,6 +220,9 @@ def test_seasons_draw_the_same_family_around_each_seasons_plant_on_its_own_days(
     assert runs.training_buildings(short, "train") == "train" and runs.training_buildings(short, None) is None
     with pytest.raises(ValueError, match="seasons"):
         runs.training_buildings(short, None, (short, outage))
+    with pytest.raises(ValueError, match=r"seasons \['short', 'short-outage'\] needs buildings='train'"):
+        runs.validation_buildings(short, None, ("short", "short-outage"))
+    assert runs.validation_buildings(short, None) == [short]
 
     val = runs.validation_buildings(short, "train", (short, outage))
     assert [(_member_index(m.name), m.validation_days) for m in val] == \
