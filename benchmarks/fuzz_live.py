@@ -474,8 +474,8 @@ def _run(opts, fuzz_ep: str | None, templates: Templates, tmp: Path, tag: str) -
     from bridge.launcher import RunOptions, run
     from bridge.session import zenoh_config
 
-    ro = RunOptions(site=opts.site, scenario=opts.scenario, controller=opts.controller, estimator=opts.estimator, days=opts.days,
-                    seed=opts.seed, record=str(tmp / f"{tag}.rrd"), log_dir=str(tmp / f"logs-{tag}"),
+    ro = RunOptions(site=opts.site, scenario=opts.scenario, controller=opts.controller, estimator=opts.estimator,
+                    days=opts.days, seed=opts.seed, record=str(tmp / f"{tag}.rrd"), log_dir=str(tmp / f"logs-{tag}"),
                     connect=[fuzz_ep] if fuzz_ep else [], timeout_s=opts.timeout, verbose=True, clock=opts.clock,
                     speed=opts.speed)
     if fuzz_ep is None:  # a watcher peer that keeps the clean run's messages as templates
@@ -550,7 +550,8 @@ def fuzz(opts) -> dict:
     fb = len(fuzzed.get("buildings", {}).get(BUILDING, {}).get("fallback_slots", []))
     fb0 = len(clean.get("buildings", {}).get(BUILDING, {}).get("fallback_slots", []))
     return {
-        "site": opts.site, "scenario": opts.scenario, "controller": clean.get("controller"), "estimator": opts.estimator,
+        "site": opts.site, "scenario": opts.scenario, "controller": clean.get("controller"),
+        "estimator": opts.estimator,
         "clock": opts.clock, "speed": opts.speed,
         "days": opts.days, "slots": slots, "payloads_asked": opts.payloads, "payloads_sent": sent_total,
         "stayed_valid_not_sent": fz.stayed_valid, "config_replies_sent": fz.replies, "classes": dict(fz.classes),
