@@ -201,7 +201,8 @@ class Proc:
         self.name = role if building is None else f"{role}-{building}"
         self.log_path = log_dir / f"{self.name}.log"
         self.out_path = log_dir / f"{self.name}.out"
-        cmd = [sys.executable, "-m", "bridge.cli"] + (["-v"] if verbose else []) + argv
+        # -X faulthandler: a child killed by a signal (a fault in native code) leaves its Python stack in its log
+        cmd = [sys.executable, "-X", "faulthandler", "-m", "bridge.cli"] + (["-v"] if verbose else []) + argv
         self.cmd = cmd
         self.endpoint: str | None = None  # where a router child listens
         self._log = open(self.log_path, "w")  # noqa: SIM115 - closed in wait()
@@ -394,6 +395,22 @@ def start_helpers(mesh: Mesh, *, site: str, buildings: list[str], record: Path |
     return procs
 
 
+def exit_text(rc: int | None) -> str:
+    """``exited with 1``; for a child killed by a signal, ``exited with -11 (SIGSEGV)``."""
+    if rc is not None and rc < 0:
+        try:
+            return f"exited with {rc} ({signal.Signals(-rc).name})"
+        except ValueError:
+            pass
+    return f"exited with {rc}"
+
+
+def _died(p: Proc, rc: int | None) -> str:
+    """What a child's early death says: how it ended and the end of its log (longer after a signal: the
+    Python stack faulthandler wrote there)."""
+    return f"{p.name} {exit_text(rc)} before the run started:\n{p.log_tail(60 if rc is not None and rc < 0 else 15)}"
+
+
 def watch_startup(helpers: list[Proc], mains: list[Proc], started, reported: set[str]) -> None:
     """Raise if a helper died before the run started (``started()`` true); log it afterwards."""
     for p in helpers:
@@ -402,13 +419,13 @@ def watch_startup(helpers: list[Proc], mains: list[Proc], started, reported: set
             continue
         reported.add(p.name)
         if not started():
-            raise RuntimeError(f"{p.name} exited with {rc} before the run started:\n{p.log_tail()}")
-        log.warning("run: %s exited with %s during the run", p.name, rc)
+            raise RuntimeError(_died(p, rc))
+        log.warning("run: %s %s during the run", p.name, exit_text(rc))
     for p in mains:
         rc = p.poll()
         if rc not in (None, 0) and p.name not in reported and not started():
             reported.add(p.name)
-            raise RuntimeError(f"{p.name} exited with {rc} before the run started:\n{p.log_tail()}")
+            raise RuntimeError(_died(p, rc))
 
 
 #: how long the run's own recorder may empty its queue after the run (its messages are the run's, so

@@ -292,3 +292,27 @@ def test_twin_paused_then_killed_the_others_wait_and_a_new_run_starts_afresh(tmp
     assert "slot 0 again: a new run, resetting" in (tmp_path / "controller.log").read_text()
     assert "slot 0 again: a new run, resetting" in (tmp_path / "estimator.log").read_text()
     assert "the twin is back" in (tmp_path / "controller.log").read_text()
+
+
+def test_a_child_killed_by_a_signal_leaves_its_python_stack_and_the_signal_is_named(tmp_path):
+    """A child of ``cotwin run`` that dies in native code (a SIGSEGV seen once in CI: an MPC controller at
+    start-up, no trace left) writes its Python stack into its log (``-X faulthandler``), and the launcher's
+    error names the signal."""
+    import time
+
+    from bridge.launcher import Proc, watch_startup
+
+    p = Proc("recorder", None, ["record", "--out", str(tmp_path / "r.rrd"), "--listen", loopback_endpoint()], tmp_path)
+    try:
+        deadline = time.monotonic() + 60
+        while "open" not in p.log_path.read_text() and time.monotonic() < deadline:  # its session is up
+            time.sleep(0.1)
+        p.popen.send_signal(signal.SIGSEGV)
+    finally:
+        rc = p.wait(30)
+    assert rc == -signal.SIGSEGV
+    with pytest.raises(RuntimeError) as e:
+        watch_startup([p], [], lambda: False, set())
+    msg = str(e.value)
+    assert msg.startswith("recorder exited with -11 (SIGSEGV) before the run started"), msg[:200]
+    assert "Fatal Python error: Segmentation fault" in msg and 'File "' in msg, msg[-2000:]
