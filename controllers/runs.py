@@ -327,8 +327,8 @@ def run_train(agent: str = "ddpg", scenario: str = "kolkata-summer", episodes: i
               test_days: int | None = None, empc_factory=None, on_eval=None, **overrides) -> dict:
     """Train ``agent`` (ddpg, td3, combo or combo-priced) and write the run folder ``out``; returns the summary
     dict (with the trained ``actor``). ``overrides``: hyperparameters by name, task fields as ``task_<name>``
-    (they win over the agent's own task fields; ``task_outage_reserve`` defaults to
-    :func:`outage_reserve_default`)."""
+    (they win over the agent's own task fields; ``task_outage_reserve`` and ``task_outage_features`` default
+    to :func:`outage_reserve_default`)."""
     import importlib
 
     module, task, task_fields = agent_task(agent)
@@ -339,8 +339,9 @@ def run_train(agent: str = "ddpg", scenario: str = "kolkata-summer", episodes: i
     alg = importlib.import_module(f"{__package__}.{module}")
     over = {f"task_{k}": v for k, v in task_fields.items()}
     if any(outage_reserve_default(s) for s in (scenario, *(overrides.get("seasons") or ()))):
-        # the outage reserve is the task wherever outages are announced
-        over["task_outage_reserve"] = True
+        # the outage reserve, and the outage's length in the observation, are the task wherever outages are
+        # announced
+        over["task_outage_reserve"] = over["task_outage_features"] = True
     over.update({k: v for k, v in overrides.items() if v is not None})
     if episodes is not None:
         over["episodes"] = episodes

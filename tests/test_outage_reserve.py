@@ -110,6 +110,33 @@ def test_outage_outlook_and_its_need_by_hand(outage):
     assert np.isinf(n0[0]) and need0[0] == 0.0
 
 
+@pytest.mark.parametrize("task", [{}, {"layout": "central"}, {"task": "combo"}])
+def test_outage_features_add_the_announced_outages_hours_still_to_come_and_change_nothing_else(outage, task):
+    """``outage_features``: one last column, the hours of the announced outage still to come (22 May: 15:00-19:00,
+    so 4 h from midnight to its start, 3 h at 16:00, none after it; 21 May: none announced, nor the next
+    morning); every other column as without it (the agents shipped before it see what they saw)."""
+    import datetime as dt
+
+    from drl_fakes import FakeEmpc
+
+    from twin.tasks import Context
+
+    kw = dict(split="test", outage_reserve=True, normalize=False, empc_factory=lambda cfg: FakeEmpc(cfg), **task)
+    with_, without = (MicrogridEnv(outage, outage_features=on, **kw).core.task for on in (True, False))
+    with_.reset(4, seed=0)
+    without.reset(4, seed=0)
+    assert with_.obs_dim == without.obs_dim + 1 and with_.features[-1].unit == "h"
+    core = MicrogridEnv(outage, **kw).core
+    exo = np.concatenate([core._exo_rows([dt.date(2024, 5, 22)], k) for k in (0, 32, 40)]
+                         + [core._exo_rows([dt.date(2024, 5, 21)], 0)])
+    ctx = Context(np.full((4, 7), 25.0), np.full(4, 0.5), np.full(4, 5.0), exo)
+    a, b = with_.observe(ctx), without.observe(ctx)
+    a = a if a.ndim == 3 else a[:, None, :]
+    b = b if b.ndim == 3 else b[:, None, :]
+    assert_allclose(a[:, :, -1], np.broadcast_to(np.array([[4.0], [3.0], [0.0], [0.0]]), a.shape[:2]))
+    assert_allclose(a[:, :, :-1], b)
+
+
 def test_combos_priced_empc_sees_an_announced_outages_kwh_at_the_fuel_cost(outage):
     from drl_fakes import FakeEmpc
 

@@ -143,6 +143,11 @@ class TaskConfig:
     """Charging power the reserve floor's rise ahead of an outage assumes. [kW]"""
     outage_reserve_margin: float = 1.0
     """Factor on the outage's forecast energy need the reserve holds. [-]"""
+    outage_features: bool = False
+    """One more observation column, last: the announced outage's hours still to come (from its start; the rest
+    of it while islanded; 0 if none is in the forecast), at most 24. Without it a learner sees when the next
+    outage starts and whether the grid is up, not how long the outage lasts. Off: the observation of the
+    agents shipped before it. [-]"""
 
     def __post_init__(self) -> None:
         for name, allowed in (("task", ("pure", "combo")), ("layout", ("central", "zone")),
@@ -324,6 +329,24 @@ def outage_outlook(fc: Forecast) -> np.ndarray:
     return np.concatenate([[float(start)], need])
 
 
+def outage_hours_left(fc: Forecast) -> float:
+    """Hours of the next announced outage still to come [h]: its length from its start, or while islanded the
+    rest of it; until the grid is forecast back or the forecast ends, at most 24; 0 if none is announced."""
+    grid = np.asarray(fc.grid_available, bool)
+    out = np.nonzero(~grid)[0]
+    if not out.size:
+        return 0.0
+    start = int(out[0])
+    up = np.nonzero(grid[start:])[0]
+    slots = int(up[0]) if up.size else grid.size - start
+    return min(slots * fc.slot_s / 3600.0, FORECAST_HOURS)
+
+
+def _outage_length_feature() -> Feature:
+    return _hours("hours of the announced outage still to come (from its start; the rest of it if islanded; 0 "
+                  "if none)")
+
+
 def outage_need_kwh(outlook: np.ndarray, hvac_kw) -> np.ndarray:
     """The announced outage's forecast need at the bus [kWh] with the HVAC at ``hvac_kw`` [kW], from
     :func:`outage_outlook` rows ``(..., 1 + len(OUTAGE_HVAC_KW))``: interpolated in its table."""
@@ -351,7 +374,8 @@ def next_band(fc: Forecast) -> tuple[float, float]:
 
 
 # layout of the exogenous vector: scalars, then the zones' gains, outlook, weather, time, the generator rule's two
-# HVAC inputs (ventilation need, outdoor humidity; not observed) and the outage outlook (read from the end)
+# HVAC inputs (ventilation need, outdoor humidity; not observed), the announced outage's hours still to come
+# (observed with outage_features) and the outage outlook (these two read from the end)
 _S = ("price", "outdoor", "band_lo", "band_hi", "next_lo", "next_hi", "non_hvac", "pv", "grid", "hour")
 _IX = {k: i for i, k in enumerate(_S)}
 _N_OUTLOOK, _N_WEATHER, _N_TIME = 8 + PRICE_HOURS, 7, 7
@@ -383,7 +407,7 @@ class Task:
         self.params = scenario.params
         self.cfg = cfg
         self.n = scenario.n_zones
-        self.features = self._features()
+        self.features = self._features() + ([_outage_length_feature()] if cfg.outage_features else [])
         self.obs_dim = len(self.features)
         self.ref = np.array([f.ref for f in self.features])
         self.scale = np.array([f.scale for f in self.features])
@@ -429,7 +453,7 @@ class Task:
         vent, w_out = forecast_now(fc)  # what the generator rule's HVAC estimate needs (expected_hvac_kw)
         hvac = [0.0 if vent is None else vent, -1.0 if w_out is None else w_out]  # -1: no humidity forecast
         return np.concatenate([s, np.asarray(fc.gains_kw[0], float), price_outlook(fc), weather_values(obs, fc),
-                               time_values(obs, fc), hvac, outage_outlook(fc)])
+                               time_values(obs, fc), hvac, [outage_hours_left(fc)], outage_outlook(fc)])
 
     def _exo_parts(self, exo: np.ndarray):
         """(scalars by name, gains (B, n), outlook (B, 32), weather (B, 7), time (B, 7))."""
@@ -454,6 +478,9 @@ class Task:
     def observe(self, ctx: Context) -> np.ndarray:
         """(B, *obs_shape) float32 observations, normalised if ``cfg.normalize``."""
         x = self._physical(ctx)  # a new array: normalised in place
+        if self.cfg.outage_features:  # the last column, every agent's
+            left = ctx.exo[:, -(2 + len(OUTAGE_HVAC_KW))]
+            x = np.concatenate([x, np.broadcast_to(left[:, None, None], x.shape[:2] + (1,))], axis=2)
         if self.cfg.normalize:
             x -= self.ref
             x /= self.scale
