@@ -53,8 +53,10 @@ else the MPC's own one-step observer (the zone temperatures it predicted for now
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import math
+import threading
 import time
 from dataclasses import dataclass
 
@@ -139,6 +141,20 @@ def blocking(horizon: int, fine: int, coarse: int) -> list[int]:
     return steps
 
 
+#: CasADi builds expressions and loads solver plugins through process-wide state that is not thread-safe: a
+#: controller process serving two buildings (a thread each) crashed (SIGSEGV in ``ca.qpsol``) when both built
+#: their problems at once, 1 start in ~40 of a two-building run here. Problems are built one at a time.
+_BUILD_LOCK = threading.Lock()
+
+
+def _built_one_at_a_time(init):
+    @functools.wraps(init)
+    def wrapper(*args, **kwargs):
+        with _BUILD_LOCK:
+            return init(*args, **kwargs)
+    return wrapper
+
+
 class _Problem:
     """One MPC problem over ``horizon`` slots in intervals of ``steps`` slots, built once, solved many times.
 
@@ -149,6 +165,7 @@ class _Problem:
     (:meth:`expand`). ``params`` is the model the controller is given.
     """
 
+    @_built_one_at_a_time
     def __init__(self, params: PlantParams, horizon: int, *, integrated: bool, solver: str, comfort: str = "band",
                  criticality=None, setpoint_c: float = 24.0, comfort_weight: float = 50.0,
                  comfort_quadratic: float = 20.0, unserved_penalty: float | None = None, throughput_cost: float = 0.05,

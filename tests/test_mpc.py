@@ -336,3 +336,35 @@ def test_predicted_fuel_over_an_outage_day_equals_the_plants(exact_outage):
     burnt = float(np.sum(traj["dg_fuel_l"]))
     assert burnt > 1.0  # the set ran
     assert_allclose(np.nansum(traj["ctrl_fuel_pred_l"]), burnt, rtol=0.01)
+
+
+_THREADS_SCRIPT = """
+import sys, threading
+from controllers.mpc import _Problem
+from twin.scenario import load_scenario
+p = load_scenario("kolkata-summer").params
+for _ in range(int(sys.argv[1])):
+    bar = threading.Barrier(4)
+    def build():
+        bar.wait()
+        _Problem(p, 12, integrated=True, solver="piqp", steps=[1] * 12)
+    threads = [threading.Thread(target=build) for _ in range(4)]
+    [t.start() for t in threads]
+    [t.join() for t in threads]
+print("built")
+"""
+
+
+@pytest.mark.timeout(240)
+def test_problems_built_in_several_threads_at_once_do_not_crash_the_process():
+    """A controller process serving several buildings builds one problem per building, a thread each: CasADi's
+    construction is not thread-safe (a SIGSEGV in ``ca.qpsol``, 1 start in ~40 of a two-building run), so the
+    problems are built one at a time. Four threads at once, 40 times, in a child process (a crash is its exit
+    code); without the lock this crashed here in about one run of three."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    out = subprocess.run([sys.executable, "-X", "faulthandler", "-c", _THREADS_SCRIPT, "40"], capture_output=True,
+                         text=True, timeout=220, cwd=Path(__file__).resolve().parents[1])
+    assert out.returncode == 0 and "built" in out.stdout, (out.returncode, out.stderr[-3000:])
