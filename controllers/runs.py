@@ -322,13 +322,23 @@ def outage_reserve_default(scenario) -> bool:
     return bool(sc.outages) and bool(sc.forecast.outages_announced)
 
 
+def outage_task_defaults(task: str, scenarios) -> dict:
+    """The task options a trainer defaults to where any of ``scenarios`` announces outages: the outage reserve
+    (every task), and for Combo the outage's length in the observation (``outage_features``: on kolkata-outage's
+    validation days it lowered both Combos' scores and raised DDPG's and TD3's, one seed each;
+    docs/learning.md). Elsewhere none: the task of every agent trained without outages."""
+    if not any(outage_reserve_default(s) for s in scenarios):
+        return {}
+    return {"task_outage_reserve": True, "task_outage_features": task == "combo"}
+
+
 def run_train(agent: str = "ddpg", scenario: str = "kolkata-summer", episodes: int | None = None, seed: int = 1,
               out: str | None = None, preset: str = "default", algo: str | None = None, progress: bool = False,
               test_days: int | None = None, empc_factory=None, on_eval=None, **overrides) -> dict:
     """Train ``agent`` (ddpg, td3, combo or combo-priced) and write the run folder ``out``; returns the summary
     dict (with the trained ``actor``). ``overrides``: hyperparameters by name, task fields as ``task_<name>``
     (they win over the agent's own task fields; ``task_outage_reserve`` and ``task_outage_features`` default
-    to :func:`outage_reserve_default`)."""
+    to :func:`outage_task_defaults`)."""
     import importlib
 
     module, task, task_fields = agent_task(agent)
@@ -338,10 +348,7 @@ def run_train(agent: str = "ddpg", scenario: str = "kolkata-summer", episodes: i
         module = algo
     alg = importlib.import_module(f"{__package__}.{module}")
     over = {f"task_{k}": v for k, v in task_fields.items()}
-    if any(outage_reserve_default(s) for s in (scenario, *(overrides.get("seasons") or ()))):
-        # the outage reserve, and the outage's length in the observation, are the task wherever outages are
-        # announced
-        over["task_outage_reserve"] = over["task_outage_features"] = True
+    over.update(outage_task_defaults(task, (scenario, *(overrides.get("seasons") or ()))))
     over.update({k: v for k, v in overrides.items() if v is not None})
     if episodes is not None:
         over["episodes"] = episodes

@@ -255,7 +255,7 @@ def test_a_tiny_training_over_seasons_has_the_outage_reserve_and_selects_over_ev
     hp = json.loads((tmp_path / "a" / "hyperparameters.json").read_text())
     assert hp["seasons"] == list(seasons)
     assert hp["task"]["outage_reserve"] is True  # one season announces outages
-    assert hp["task"]["outage_features"] is True and a["actor"].net[0].in_features == 59  # and the outage's length
+    assert hp["task"]["outage_features"] is False and a["actor"].net[0].in_features == 58  # Combo's only
     cfg = TaskConfig(**json.loads((tmp_path / "a" / "config.json").read_text())["task"])
     per = []
     for path in seasons:

@@ -91,6 +91,15 @@ def test_training_on_announced_outages_turns_the_reserve_on(outage):
     assert not outage_reserve_default(outage.with_overrides(forecast={"outages_announced": False}))
 
 
+def test_outage_task_defaults_turn_the_reserve_on_everywhere_and_the_outage_length_for_combo_only(outage):
+    from controllers.runs import outage_task_defaults
+
+    assert outage_task_defaults("combo", ("kolkata-summer", outage)) == {"task_outage_reserve": True,
+                                                                         "task_outage_features": True}
+    assert outage_task_defaults("pure", (outage,)) == {"task_outage_reserve": True, "task_outage_features": False}
+    assert outage_task_defaults("combo", ("kolkata-summer", "paper")) == {}
+
+
 def test_outage_outlook_and_its_need_by_hand(outage):
     import datetime as dt
 
