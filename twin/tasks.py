@@ -311,18 +311,27 @@ def weather_values(obs: Observation, fc: Forecast) -> np.ndarray:
 OUTAGE_HVAC_KW = (0.0, 2.0, 4.0, 6.0, 8.0, 10.0, 15.0, 20.0, 30.0)
 
 
+def next_outage(fc: Forecast) -> tuple[int, int] | None:
+    """(first slot, slot after the last) of the next announced outage in the forecast (from now, if islanded
+    now; its end is the forecast's if the grid is not forecast back within it), or None."""
+    grid = np.asarray(fc.grid_available, bool)
+    out = np.nonzero(~grid)[0]
+    if not out.size:
+        return None
+    start = int(out[0])
+    up = np.nonzero(grid[start:])[0]
+    return start, start + (int(up[0]) if up.size else grid.size - start)
+
+
 def outage_outlook(fc: Forecast) -> np.ndarray:
     """[slots until the next announced outage (0: islanded now, inf: none in the forecast), then the energy
     it is forecast to need at the bus with the HVAC at each power of :data:`OUTAGE_HVAC_KW` [kWh]]: the sum
     over its slots (from now, if islanded now) of ``max(0, non-HVAC load + HVAC - PV) slot_h``, forecasts
     only. The need is convex in the HVAC power, so interpolating the table over-estimates it, never less."""
-    grid = np.asarray(fc.grid_available, bool)
-    out = np.nonzero(~grid)[0]
-    if not out.size:
+    window = next_outage(fc)
+    if window is None:
         return np.concatenate([[INF], np.zeros(len(OUTAGE_HVAC_KW))])
-    start = int(out[0])
-    up = np.nonzero(grid[start:])[0]
-    end = start + (int(up[0]) if up.size else grid.size - start)
+    start, end = window
     base = np.asarray(fc.non_hvac_kw[start:end], float) - np.asarray(fc.pv_kw[start:end], float)
     slot_h = fc.slot_s / 3600.0
     need = [float(np.maximum(base + h, 0.0).sum() * slot_h) for h in OUTAGE_HVAC_KW]
@@ -332,14 +341,10 @@ def outage_outlook(fc: Forecast) -> np.ndarray:
 def outage_hours_left(fc: Forecast) -> float:
     """Hours of the next announced outage still to come [h]: its length from its start, or while islanded the
     rest of it; until the grid is forecast back or the forecast ends, at most 24; 0 if none is announced."""
-    grid = np.asarray(fc.grid_available, bool)
-    out = np.nonzero(~grid)[0]
-    if not out.size:
+    window = next_outage(fc)
+    if window is None:
         return 0.0
-    start = int(out[0])
-    up = np.nonzero(grid[start:])[0]
-    slots = int(up[0]) if up.size else grid.size - start
-    return min(slots * fc.slot_s / 3600.0, FORECAST_HOURS)
+    return min((window[1] - window[0]) * fc.slot_s / 3600.0, FORECAST_HOURS)
 
 
 def _outage_length_feature() -> Feature:
