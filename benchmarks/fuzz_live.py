@@ -355,6 +355,8 @@ class Fuzzer:
                 self.stop.wait(0.005)
                 continue
             for _ in range(min(burst, 50)):
+                if self.live.slot >= stop_at:  # a starved fuzzer thread must not fire into the run's last slots
+                    break
                 key, payload = self._one()
                 self.session.put(key, payload, congestion_control=self.block, allowed_destination=self.remote)
                 self.sent[key] += 1

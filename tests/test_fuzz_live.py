@@ -32,13 +32,14 @@ def test_2000_payloads_at_every_key_crash_nothing_are_all_counted_and_change_no_
     # a process retries an endpoint of its own run that another run took over (docs/protocol.md); their
     # messages on the same keys were then counted here (a twin took 45 commands from another test's run)
     site = f"fuzz{os.getpid()}"
+    # the realtime clock at 0.3 s a slot: the fuzzer stops at 75 % of the run, which leaves its last payloads
+    # 3.6 s to arrive before the twin's closing count (a lockstep day of ~10 ms slots left 0.12 s: in CI a
+    # starved fuzzer fired its last 17 commands after the twin had finished, and they were never counted)
     r = fuzz_live.fuzz(Namespace(payloads=2000, scenario="kolkata-summer", controller="rule", estimator="kalman",
-                                 days=1, seed=0, rate=3000.0, timeout=30.0, clock="lockstep", speed=1.0,
+                                 days=1, seed=0, rate=3000.0, timeout=30.0, clock="realtime", speed=6000.0,
                                  site=site))
     assert r["crashed"] == {} and r["complete"], (r["crashed"], r["exit_codes"])
-    # a fast run may end before all are out: the fuzzer stops at 75 % of a lockstep day that
-    # lasts 1-2 s (750 sent in a fresh clone on 2026-12-15, once the twin's forecasts got faster)
-    assert r["payloads_sent"] >= 500, r["payloads_sent"]
+    assert r["payloads_sent"] >= 1500, r["payloads_sent"]  # 65 % of 14 s at most 3,000 a second: all, normally
     assert set(r["classes"]) >= {"field", "replayed", "stale", "future", "key", "garbage"}, r["classes"]
     seen = {k: r[k] for k in ("peers_met", "real_seen", "dropped", "fuzz_stopped_at_slot")}
     receivers = {row["receiver"] for row in r["rows"]}

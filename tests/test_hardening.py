@@ -364,7 +364,9 @@ def test_50000_far_future_measurements_cost_a_controller_little_and_are_all_coun
     finally:
         end(ctl)
     assert ctl.returncode == 0, log.read_text()[-3000:]
-    out = json.loads(log.read_text().strip().splitlines()[-1])
+    # its summary is the last JSON line: stdout and the log share the file, and a log line of a Zenoh callback
+    # may come after it (seen in CI: "... alive/controller gone")
+    out = json.loads([ln for ln in log.read_text().splitlines() if ln.startswith("{")][-1])
     why = out["counters"]["ignored_why"]
     assert out["counters"]["received"]["measurement"] == n + 3 - out.get("dropped", 0)
     assert why["future"] == n - out.get("dropped", 0), why
