@@ -542,7 +542,8 @@ def fuzz(opts) -> dict:
         thread.join(10)
         queryable.undeclare()
         sub.undeclare()
-    rows = account(dict(fz.sent), counters_of(clean), counters_of(fuzzed), opts.site)
+    c_clean, c_fuzzed = counters_of(clean), counters_of(fuzzed)
+    rows = account(dict(fz.sent), c_clean, c_fuzzed, opts.site)
     exit_codes = fuzzed.get("exit_codes", {})
     crashed = {k: rc for k, rc in exit_codes.items() if rc not in (0, None)}
     sent_total = sum(fz.sent.values())
@@ -573,7 +574,7 @@ def fuzz(opts) -> dict:
                                        "config_reply"),
         "firing_s": fz.firing_s,
         "logs": str(tmp),
-        "counters_clean": counters_of(clean), "counters_fuzzed": counters_of(fuzzed),
+        "counters_clean": c_clean, "counters_fuzzed": c_fuzzed,
         "real_seen": {"clean": dict(clean_t.seen), "fuzzed": dict(live_t.seen)},
         "peers_met": {"clean": clean.get("peers_met"), "fuzzed": fuzzed.get("peers_met")},
     }

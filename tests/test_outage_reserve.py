@@ -131,11 +131,11 @@ def test_outage_features_add_the_announced_outages_hours_still_to_come_and_chang
     from twin.tasks import Context
 
     kw = dict(split="test", outage_reserve=True, normalize=False, empc_factory=lambda cfg: FakeEmpc(cfg), **task)
-    with_, without = (MicrogridEnv(outage, outage_features=on, **kw).core.task for on in (True, False))
+    core = MicrogridEnv(outage, outage_features=True, **kw).core
+    with_, without = core.task, MicrogridEnv(outage, **kw).core.task
     with_.reset(4, seed=0)
     without.reset(4, seed=0)
     assert with_.obs_dim == without.obs_dim + 1 and with_.features[-1].unit == "h"
-    core = MicrogridEnv(outage, **kw).core
     exo = np.concatenate([core._exo_rows([dt.date(2024, 5, 22)], k) for k in (0, 32, 40)]
                          + [core._exo_rows([dt.date(2024, 5, 21)], 0)])
     ctx = Context(np.full((4, 7), 25.0), np.full(4, 0.5), np.full(4, 5.0), exo)

@@ -474,6 +474,10 @@ class Task:
         w_out = exo[:, e + 1]
         return exo[:, e], (None if (w_out < 0).any() else w_out)
 
+    def _outage_hours_left(self, exo: np.ndarray) -> np.ndarray:
+        """(B,) the announced outage's hours still to come (:func:`outage_hours_left`), just before the outlook."""
+        return exo[:, -(2 + len(OUTAGE_HVAC_KW))]
+
     def _outage(self, ctx: Context) -> tuple[np.ndarray, np.ndarray]:
         """(slots until the next announced outage (B,), its forecast energy need at the bus (B,) [kWh]) with
         the HVAC at the last slot's power, times ``outage_reserve_margin``."""
@@ -484,7 +488,7 @@ class Task:
         """(B, *obs_shape) float32 observations, normalised if ``cfg.normalize``."""
         x = self._physical(ctx)  # a new array: normalised in place
         if self.cfg.outage_features:  # the last column, every agent's
-            left = ctx.exo[:, -(2 + len(OUTAGE_HVAC_KW))]
+            left = self._outage_hours_left(ctx.exo)
             x = np.concatenate([x, np.broadcast_to(left[:, None, None], x.shape[:2] + (1,))], axis=2)
         if self.cfg.normalize:
             x -= self.ref
