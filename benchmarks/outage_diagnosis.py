@@ -1,8 +1,9 @@
 """Where a controller's extra cost on outage days comes from: per day, its fuel, unserved energy, total
 cost and the battery's SOC when the grid goes out, against a reference controller (the MPC by default).
 
-    python benchmarks/outage_diagnosis.py [--scenario kolkata-outage] [--split test|validation]
-        [--controllers mpc,rule,ddpg,td3,combo,combo-priced] [--reference mpc] [--checkpoint NAME=FOLDER] [--json]
+    python benchmarks/outage_diagnosis.py [--scenario kolkata-outage] [--split test|validation|train]
+        [--dates 2024-05-09,...] [--controllers mpc,rule,ddpg,td3,combo,combo-priced] [--reference mpc]
+        [--checkpoint NAME=FOLDER] [--json]
 
 It runs the controllers with ``run_compare`` (what ``cotwin compare`` wraps: same days, same seed). The
 table has one row per controller and day; then one JSON line (keys carry units).
@@ -11,6 +12,7 @@ table has one row per controller and day; then one JSON line (keys carry units).
 from __future__ import annotations
 
 import argparse
+import datetime as dt
 import json
 import sys
 from pathlib import Path
@@ -48,7 +50,8 @@ def per_day(traj) -> list[dict]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default="kolkata-outage")
-    ap.add_argument("--split", default="test", choices=("test", "validation"))
+    ap.add_argument("--split", default="test", choices=("test", "validation", "train"))
+    ap.add_argument("--dates", default=None, help="comma-separated ISO dates (of any split) instead of --split")
     ap.add_argument("--days", type=int, default=None)
     ap.add_argument("--controllers", default="mpc,rule,ddpg,td3,combo,combo-priced")
     ap.add_argument("--reference", default="mpc")
@@ -62,8 +65,9 @@ def main(argv=None) -> int:
     for item in args.checkpoint:
         name, _, folder = item.partition("=")
         options[name] = {"checkpoint": folder}
+    dates = [dt.date.fromisoformat(d.strip()) for d in args.dates.split(",")] if args.dates else None
     res = run_compare(args.scenario, args.controllers, days=args.days, split=args.split, options=options,
-                      progress=not args.json)
+                      progress=not args.json, dates=dates)
     days = {name: per_day(t) for name, t in res["trajectories"].items()}
     ref = days.get(args.reference)
     lines = ["| controller | date | outage [h] | SOC at outage | ref SOC at outage | SOC after | fuel [Rs] | "

@@ -17,7 +17,7 @@ from .hvac import hvac_power_kw, outdoor_air_share
 from .moisture import coil_latent_kw, default_zone_humidity_kg_kg
 
 __all__ = ["generator_rule_kw", "GENERATOR_SOC_ON", "outage_reserve_soc", "reserve_power_kw", "expected_hvac_kw",
-           "forecast_now"]
+           "forecast_now", "usable_kwh", "deliverable_kw", "curtailed_flows"]
 
 
 def expected_hvac_kw(temperature_c, flow_kg_s, outdoor_c, params, ventilation_kg_s=None, outdoor_humidity_kg_kg=None,
@@ -60,6 +60,52 @@ def forecast_now(fc) -> tuple:
             None if fc.outdoor_humidity_kg_kg is None else float(fc.outdoor_humidity_kg_kg[0]))
 
 
+def usable_kwh(soc, params) -> np.ndarray:
+    """Energy the battery can deliver at the bus from SOC ``soc`` down to its floor [kWh] (after a slot's
+    self-discharge, at the discharge efficiency), vectorised."""
+    bt = params.battery
+    e_free = stored_energy_kwh(np.asarray(soc, float) * bt.capacity_kwh, 0.0, 0.0, bt, float(params.slot_s))
+    return bt.discharge_efficiency * (e_free - bt.soc_min * bt.capacity_kwh)
+
+
+def deliverable_kw(soc, params) -> np.ndarray:
+    """The largest discharge the battery can hold over the next slot from SOC ``soc`` [kW] (>= 0): its power
+    limit, or what its energy above the floor allows."""
+    lo, _ = feasible_power_kw(np.asarray(soc, float), params.battery, float(params.slot_s))
+    return np.maximum(-lo, 0.0)
+
+
+def curtailed_flows(flow_kg_s, flow_lo_kg_s, cap_kw, hvac_kw_of, iterations: int = 20) -> np.ndarray:
+    """Airflows scaled towards their minimum, ``lo + s (flow - lo)`` with the largest ``s`` in [0, 1] whose
+    HVAC power ``hvac_kw_of(flows)`` is at most ``cap_kw``, per building (bisection; ``s`` = 1 where the
+    flows are within the cap, 0 where even the minimum is not). The HVAC's power rises with every airflow,
+    so ``s`` is found to 2^-iterations.
+
+    Parameters
+    ----------
+    flow_kg_s : array (B, n)
+        Airflows asked for. [kg/s]
+    flow_lo_kg_s : array (n,) or (B, n)
+        The zones' minimum airflows. [kg/s]
+    cap_kw : array (B,)
+        The HVAC power allowed. [kW]
+    hvac_kw_of : callable
+        (B, n) airflows -> (B,) the HVAC's power [kW] (:func:`expected_hvac_kw` at the zones' state).
+    """
+    flow = np.asarray(flow_kg_s, float)
+    lo = np.broadcast_to(np.asarray(flow_lo_kg_s, float), flow.shape)
+    cap = np.asarray(cap_kw, float)
+    over = hvac_kw_of(flow) > cap
+    if not over.any():
+        return flow
+    a, b = np.zeros(len(flow)), np.ones(len(flow))
+    for _ in range(iterations):
+        m = 0.5 * (a + b)
+        ok = hvac_kw_of(lo + m[:, None] * (flow - lo)) <= cap
+        a, b = np.where(ok, m, a), np.where(ok, b, m)
+    return np.where(over[:, None], lo + a[:, None] * (flow - lo), flow)
+
+
 #: SOC below which the rule spares the battery and runs the set for the whole net load [-]
 GENERATOR_SOC_ON = 0.3
 
@@ -96,15 +142,11 @@ def generator_rule_kw(soc, grid_available, net_kw, params, soc_on: float = GENER
     net = np.asarray(net_kw, float)
     grid = np.asarray(grid_available, bool)
     ds = params.diesel
-    lo, _ = feasible_power_kw(soc, params.battery, float(params.slot_s))
-    battery_can_kw = np.maximum(-lo, 0.0)  # what the battery can deliver over the slot
+    battery_can_kw = deliverable_kw(soc, params)  # what the battery can deliver over the slot
     short = net - np.where(soc >= soc_on, battery_can_kw, 0.0)
     spare = (soc < soc_on) & (net >= ds.min_kw)
     if need_kwh is not None:
-        bt = params.battery
-        e_free = stored_energy_kwh(soc * bt.capacity_kwh, 0.0, 0.0, bt, float(params.slot_s))
-        usable_kwh = bt.discharge_efficiency * (e_free - bt.soc_min * bt.capacity_kwh)
-        spare &= usable_kwh < np.asarray(need_kwh, float)
+        spare &= usable_kwh(soc, params) < np.asarray(need_kwh, float)
     cmd = np.where(net > battery_can_kw, np.clip(short, ds.min_kw, ds.rated_kw),
                    np.where(spare, np.clip(net, ds.min_kw, ds.rated_kw), 0.0))
     return np.where(grid, 0.0, cmd)

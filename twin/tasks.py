@@ -51,7 +51,16 @@ import numpy as np
 
 from .battery import deliverable_kwh
 from .diesel import marginal_fuel_cost_rs_per_kwh
-from .dispatch import expected_hvac_kw, forecast_now, generator_rule_kw, outage_reserve_soc, reserve_power_kw
+from .dispatch import (
+    curtailed_flows,
+    deliverable_kw,
+    expected_hvac_kw,
+    forecast_now,
+    generator_rule_kw,
+    outage_reserve_soc,
+    reserve_power_kw,
+    usable_kwh,
+)
 from .forecast import Forecast
 from .interface import Observation
 from .kpi import band_violation_k
@@ -148,12 +157,20 @@ class TaskConfig:
     of it while islanded; 0 if none is in the forecast), at most 24. Without it a learner sees when the next
     outage starts and whether the grid is up, not how long the outage lasts. Off: the observation of the
     agents shipped before it. [-]"""
+    outage_hvac_cap: str = "none"
+    """Islanded, the HVAC is held to what the battery can carry: the airflows (the agent's, or Combo's eMPC's)
+    are scaled towards their minimum so that the HVAC's expected power is at most what the battery can
+    deliver this slot beside the net non-HVAC load (``power``), and also the constant HVAC power the
+    battery's usable energy carries to the announced outage's end beside the forecast non-HVAC load and PV
+    (``energy``; :meth:`Task.islanded_hvac_cap_kw`). A deferrable load is curtailed before the generator is
+    started; the set still runs for what the battery cannot carry at the minimum airflows. ``none``: the
+    action maps of the agents shipped before it. [-]"""
 
     def __post_init__(self) -> None:
         for name, allowed in (("task", ("pure", "combo")), ("layout", ("central", "zone")),
                               ("features", ("paper", "rich")), ("reward", ("paper", "env")),
                               ("w_c_mode", ("absolute", "increment")), ("battery_mode", ("power", "net_load")),
-                              ("empc_energy", ("kwh", "priced"))):
+                              ("empc_energy", ("kwh", "priced")), ("outage_hvac_cap", ("none", "power", "energy"))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"task.{name} must be one of {allowed}, got {getattr(self, name)!r}")
         if not 0.0 <= self.flow_deadband < 0.5:
@@ -478,11 +495,44 @@ class Task:
         """(B,) the announced outage's hours still to come (:func:`outage_hours_left`), just before the outlook."""
         return exo[:, -(2 + len(OUTAGE_HVAC_KW))]
 
-    def _outage(self, ctx: Context) -> tuple[np.ndarray, np.ndarray]:
+    def _outage(self, ctx: Context, hvac_kw=None) -> tuple[np.ndarray, np.ndarray]:
         """(slots until the next announced outage (B,), its forecast energy need at the bus (B,) [kWh]) with
-        the HVAC at the last slot's power, times ``outage_reserve_margin``."""
+        the HVAC at ``hvac_kw`` (default: the last slot's power), times ``outage_reserve_margin``."""
         tab = ctx.exo[:, -(1 + len(OUTAGE_HVAC_KW)):]
-        return tab[:, 0], outage_need_kwh(tab, ctx.hvac_kw) * self.cfg.outage_reserve_margin
+        hvac = ctx.hvac_kw if hvac_kw is None else hvac_kw
+        return tab[:, 0], outage_need_kwh(tab, hvac) * self.cfg.outage_reserve_margin
+
+    def islanded_hvac_cap_kw(self, ctx: Context) -> tuple[np.ndarray, np.ndarray]:
+        """(the HVAC power the battery can carry to the announced outage's end (B,), the HVAC power the
+        battery can deliver this slot (B,)) [kW], for islanded buildings (``outage_hvac_cap``).
+
+        The first is the constant HVAC power whose forecast need over the rest of the outage
+        (:func:`outage_outlook`'s table, interpolated backwards) equals the battery's usable energy: 0 if the
+        non-HVAC load alone needs more, the table's last power if even that fits. The second is the
+        battery's deliverable power less this slot's non-HVAC load net of PV, at least 0."""
+        tab = ctx.exo[:, -(1 + len(OUTAGE_HVAC_KW)):]
+        energy = usable_kwh(ctx.soc, self.params)
+        steady = np.array([np.interp(e, row, OUTAGE_HVAC_KW) for e, row in zip(energy, tab[:, 1:], strict=True)])
+        s = ctx.exo
+        now = np.maximum(deliverable_kw(ctx.soc, self.params) - (s[:, _IX["non_hvac"]] - s[:, _IX["pv"]]), 0.0)
+        return steady, now
+
+    def _hvac_kw_of(self, ctx: Context) -> Callable:
+        """airflows (B, n) -> the HVAC's expected power (B,) [kW] at the zones' state now
+        (:func:`twin.dispatch.expected_hvac_kw`, the generator rule's estimate)."""
+        s = ctx.exo
+        vent, w_out = self._hvac_exo(s)
+        return lambda flow: expected_hvac_kw(ctx.temperature_c, flow, s[:, _IX["outdoor"]], self.params, vent, w_out,
+                                             ctx.humidity_kg_kg)
+
+    def _islanded_flows(self, flow: np.ndarray, ctx: Context) -> np.ndarray:
+        """The airflows, held to the battery's HVAC budget while islanded (``outage_hvac_cap``)."""
+        islanded = ctx.exo[:, _IX["grid"]] <= 0.5
+        if self.cfg.outage_hvac_cap == "none" or not islanded.any():
+            return flow
+        steady, now = self.islanded_hvac_cap_kw(ctx)
+        cap = np.where(islanded, np.minimum(steady, now) if self.cfg.outage_hvac_cap == "energy" else now, np.inf)
+        return curtailed_flows(flow, self.flow_lo, cap, self._hvac_kw_of(ctx))
 
     def observe(self, ctx: Context) -> np.ndarray:
         """(B, *obs_shape) float32 observations, normalised if ``cfg.normalize``."""
@@ -539,10 +589,12 @@ class Task:
         grid = s[:, _IX["grid"]] > 0.5
         if grid.all():
             return np.zeros(len(grid))
-        hvac = expected_hvac_kw(ctx.temperature_c, flow, s[:, _IX["outdoor"]], self.params, *self._hvac_exo(s),
-                                ctx.humidity_kg_kg)
-        net = s[:, _IX["non_hvac"]] + hvac - s[:, _IX["pv"]]
-        need = self._outage(ctx)[1] if self.cfg.outage_reserve else None
+        net = s[:, _IX["non_hvac"]] + self._hvac_kw_of(ctx)(flow) - s[:, _IX["pv"]]
+        need = None
+        if self.cfg.outage_reserve:  # with the budget, the rest of the outage's HVAC runs at most at its steady cap
+            energy_cap = self.cfg.outage_hvac_cap == "energy"
+            hvac = np.minimum(ctx.hvac_kw, self.islanded_hvac_cap_kw(ctx)[0]) if energy_cap else None
+            need = self._outage(ctx, hvac)[1]
         return generator_rule_kw(ctx.soc, grid, net, self.params, need_kwh=need)
 
     # ---- reward ----
@@ -641,7 +693,7 @@ class PureTask(Task):
             bat, fa = a[:, :, 0].mean(axis=1), a[:, :, 1]
         d = self.cfg.flow_deadband
         frac = np.clip((0.5 * (fa + 1.0) - d) / (1.0 - 2.0 * d), 0.0, 1.0)
-        flow = self.flow_lo + frac * (self.flow_hi - self.flow_lo)
+        flow = self._islanded_flows(self.flow_lo + frac * (self.flow_hi - self.flow_lo), ctx)
         return flow, self._battery_kw(bat, ctx), self._generator_kw(flow, ctx)
 
     def _rewards(self, res):
@@ -736,6 +788,7 @@ class ComboTask(Task):
                 flow[b] = np.asarray(empc.airflows(obs, fc), float)
             else:
                 flow[b] = np.asarray(empc.act(obs, fc).flow_kg_s, float)
+        flow = self._islanded_flows(flow, ctx)
         return flow, self._battery_kw(a[:, 0], ctx), self._generator_kw(flow, ctx)
 
     def _rewards(self, res):
