@@ -26,11 +26,11 @@ def test_curtailed_flows_by_hand():
 
     flow = np.array([[1.0, 3.0], [1.0, 3.0], [1.0, 3.0], [1.0, 3.0]])
     lo = np.array([0.5, 0.5])
-    cap = np.array([100.0, 6.0, 1.0, 9.0])
+    cap = np.array([100.0, 5.0, 1.0, 9.0])
     got = curtailed_flows(flow, lo, cap, hvac)
-    # within the cap: unchanged; 6 kW: 1 + 2 (1 + 2 s (0.5 + 2.5)) = 6 -> s = 1/2; below the minimum's 3 kW: the
+    # within the cap: unchanged; 5 kW: 1 + 2 (1 + s (0.5 + 2.5)) = 5 -> s = 1/3; below the minimum's 3 kW: the
     # minimum; exactly at the cap (9 kW): unchanged
-    assert_allclose(got, [[1.0, 3.0], [0.75, 1.75], [0.5, 0.5], [1.0, 3.0]], atol=1e-5)
+    assert_allclose(got, [[1.0, 3.0], [0.5 + 0.5 / 3, 0.5 + 2.5 / 3], [0.5, 0.5], [1.0, 3.0]], atol=1e-5)
     keep = [0, 1, 3]  # where the minimum fits, the cap holds
     assert np.all(hvac(got)[keep] <= cap[keep] + 1e-9)
 
@@ -92,3 +92,16 @@ def test_islanded_the_cap_holds_the_hvac_to_the_battery_and_passes_it_with_the_g
         assert_allclose(got[:30], none[:30], rtol=0, atol=0)
     # a day without an outage: nothing changes
     assert_allclose(_day(outage, "2024-05-21", outage_hvac_cap="energy"), _day(outage, "2024-05-21"), rtol=0, atol=0)
+
+
+def test_in_a_batch_only_the_islanded_buildings_airflows_are_held(outage):
+    env = MicrogridEnv(outage, split="test", outage_reserve=True, outage_hvac_cap="energy")
+    task = env.core.task
+    up = env.core._exo_rows([dt.date(2024, 5, 21)], 32)  # 16:00, the grid up
+    out = env.core._exo_rows([dt.date(2024, 5, 22)], 32)  # 16:00, islanded (15:00-19:00)
+    ctx = Context(np.full((2, 7), 26.0), np.array([0.5, 0.5]), np.full(2, 10.0), np.concatenate([up, out]))
+    action = np.zeros((2, 7, 2))
+    action[:, :, 1] = 1.0  # full airflow
+    flow = task.setpoints(action, ctx)[0]
+    assert_allclose(flow[0], task.flow_hi, rtol=0, atol=0)  # the grid up: the agent's airflows, to the bit
+    assert np.all(flow[1] < 0.5 * task.flow_hi)  # islanded at SOC 0.5 with 3 h to go: held well below
