@@ -34,6 +34,9 @@ SITE_BUILDING = "_site"
 MAX_BUILDINGS = 256
 #: after SIGINT/SIGTERM, how long the recorder goes on emptying its queue before it drops the rest [s]
 DRAIN_S = 2.0
+#: after SIGINT/SIGTERM, how long the recorder still takes messages in (those already on their way) before it
+#: takes no more and only empties its queue [s]
+STOP_GRACE_S = 1.0
 #: kinds whose key is exactly cotwin/<site>/<building>/<kind>
 KINDS = ("measurement", "forecast", "estimate", "command", "truth", "config")
 #: kinds followed by a role: cotwin/<site>/<building>/<kind>/<role>

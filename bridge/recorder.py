@@ -48,7 +48,7 @@ from twin.kpi import band_violation_integral_kh, band_violation_k
 from . import blueprint as bp
 from .blueprint import BARS, PLOT2D, ROLE, SCALARS, STATE, TEXT, E, Logged
 from .events import LANES, BuildingEvents, Event, State
-from .keys import DRAIN_S, MAX_BUILDINGS, SITE_BUILDING, Keys, check_id, parse_key
+from .keys import DRAIN_S, MAX_BUILDINGS, SITE_BUILDING, STOP_GRACE_S, Keys, check_id, parse_key
 from .messages import ConfigMsg, MessageError, decode
 from .session import PLANT_ROLES, NodeBase, SlotGuard
 
@@ -753,8 +753,10 @@ def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", live:
     (at most ``config_wait_s``, :data:`HOLD_MAX` of them) until its config is in, so that they are checked
     against its zones, horizon and run. Per building and key, slots must go forward
     (:class:`bridge.session.SlotGuard`): replayed, stale and far-future slots are counted and not recorded,
-    gaps counted as lost slots. After a stop signal the
-    queue is emptied for at most ``drain_s`` seconds; what is left is dropped and counted.
+    gaps counted as lost slots. After a stop signal it empties its queue (it ends once the queue is empty),
+    for at most ``drain_s`` seconds; what is left is dropped and counted (``dropped_at_exit``). After
+    :data:`STOP_GRACE_S` of it, it takes no more messages in (counted: ``after_stop``), so that a sender
+    that goes on cannot keep it from ending.
     """
     path = Path(path) if path else default_recording_path()
     if path.suffix != ".rrd":
@@ -771,7 +773,7 @@ def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", live:
     guards: dict[str, SlotGuard] = {}
     same_slot: dict[tuple[str, str], set[bytes]] = {}  # per building and stream, the payloads taken in its last slot
     asks: queue.Queue = queue.Queue()
-    stats = {"unknown_buildings": 0, "dropped_at_exit": 0}
+    stats = {"unknown_buildings": 0, "dropped_at_exit": 0, "after_stop": 0}
     refused_names: set[str] = set()
 
     held: dict[str, collections.deque] = {}    # building -> its messages until its config is in
@@ -902,6 +904,8 @@ def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", live:
                     now = time.perf_counter()
                     if t_stop is None:
                         t_stop = t_said = now
+                    if not node.inbox.sealed and now - t_stop >= min(STOP_GRACE_S, drain_s):
+                        node.inbox.seal()  # what is on its way is in; a sender that goes on cannot keep it open
                     if (not len(node.inbox) and not held) or now - t_stop > drain_s:
                         break
                     if now - t_said > 10:  # a long drain says how it goes
@@ -956,6 +960,7 @@ def run_recorder(*, path: str | Path | None = None, site: str = "kolkata", live:
             stats["dropped_at_exit"] = sum(len(held.pop(b)) for b in list(held))  # the drain's time ran out
             stats["no_config"] = sorted(no_config)
             stats["dropped_at_exit"] += node.inbox.discard()
+            stats["after_stop"] = node.inbox.after_seal  # arrived after the grace: counted, not recorded
             asks.put((None, 0.0))
             worker.join(2.0)
         finally:

@@ -158,7 +158,8 @@ class Received:
 
 class Inbox:
     """A bounded queue written by Zenoh callbacks: at most ``maxlen`` items and ``max_bytes`` of payload; when
-    full, the oldest items are dropped and counted (``dropped``)."""
+    full, the oldest items are dropped and counted (``dropped``). Once sealed (:meth:`seal`), what arrives is
+    counted (``after_seal``), not queued."""
 
     def __init__(self, maxlen: int = 10_000, max_bytes: int = 64 * 2**20):
         self._q: collections.deque[Received] = collections.deque()
@@ -167,6 +168,8 @@ class Inbox:
         self._bytes = 0
         self._cv = threading.Condition()
         self.dropped = 0
+        self.sealed = False
+        self.after_seal = 0
 
     def callback(self, sample: zenoh.Sample) -> None:
         item = Received(str(sample.key_expr), sample.payload.to_bytes(), time.perf_counter())
@@ -175,6 +178,9 @@ class Inbox:
     def push(self, item) -> None:
         size = len(getattr(item, "payload", b""))
         with self._cv:
+            if self.sealed:
+                self.after_seal += 1
+                return
             while self._q and (len(self._q) >= self._maxlen or self._bytes + size > self._max_bytes):
                 old = self._q.popleft()
                 self._bytes -= len(getattr(old, "payload", b""))
@@ -202,6 +208,12 @@ class Inbox:
             self._bytes = 0
             self.dropped += n
             return n
+
+    def seal(self) -> None:
+        """Take nothing more: a process that stops empties what it holds, and a sender that goes on cannot keep
+        it from ending. What arrives after is counted in ``after_seal``."""
+        with self._cv:
+            self.sealed = True
 
     def wake(self) -> None:
         with self._cv:

@@ -100,6 +100,17 @@ def test_the_inbox_is_bounded_in_items_and_bytes_and_counts_what_it_drops():
     assert box.discard() == 2 and box.dropped == 10 and box.get(0) is None
 
 
+
+def test_a_sealed_inbox_takes_nothing_more_and_counts_it():
+    box = Inbox()
+    box.push(Received("k", b"a", 0.0))
+    box.seal()
+    for i in range(3):
+        box.push(Received("k", b"b", 1.0 + i))
+    assert len(box) == 1 and box.after_seal == 3 and box.dropped == 0
+    assert box.get(0).payload == b"a" and box.get(0) is None
+
+
 # ---------------------------------------------------------------------------------------------
 # live: a recorder flooded with made-up buildings stays bounded and stops on SIGINT
 def _threads(pid: int) -> int:
@@ -177,6 +188,47 @@ def test_a_flooded_recorder_keeps_to_its_buildings_and_stops_on_sigint_within_se
     why = c["ignored_why"]
     assert received == 4 + c["ignored"]["measurement"] + c["rejected"].get("measurement", 0), c
     assert why["unknown_building"] == c["ignored"]["measurement"] > 5000, c
+
+
+
+@pytest.mark.timeout(180)
+def test_a_recorder_told_to_drain_long_still_ends_when_a_flood_goes_on_after_its_stop(tmp_path):
+    """The launcher gives its recorders 600 s to empty their queues. A sender that goes on after the stop (a
+    forger, another run) must not keep one from ending: after a second it takes nothing more (counted)."""
+    ep_rec, ep_me = loopback_endpoint(), loopback_endpoint()
+    summary = tmp_path / "summary.json"
+    rec = spawn("record", "--out", str(tmp_path / "flood.rrd"), "--buildings", "b1", "--summary", str(summary),
+                "--drain-s", "600", "--listen", ep_rec, "--connect", ep_me, log=tmp_path / "recorder.log")
+    import zenoh
+
+    backlog = b'{"kind": "measurement", "schema": 2, "slot": 1e308}'  # each one a rejection to record
+    sent = 0
+    try:
+        with zenoh.open(zenoh_config([ep_me], [ep_rec])) as session:
+            assert _wait(lambda: any(True for _ in session.liveliness().get("cotwin/kolkata/*/alive/recorder",
+                                                                           timeout=1.0)), 120)
+            session.put("cotwin/kolkata/b1/measurement", _measurement("b1", 1))  # one message of the run
+            for _ in range(20_000):  # a queue that takes it more than its grace to empty
+                session.put("cotwin/kolkata/b1/measurement", backlog)
+            sent += 20_001
+            t0 = time.monotonic()
+            rec.send_signal(signal.SIGINT)
+            while rec.poll() is None and time.monotonic() - t0 < 120:  # the flood goes on until it has ended
+                for _ in range(100):
+                    session.put("cotwin/kolkata/b1/measurement", backlog)
+                sent += 100
+                time.sleep(0.005)
+            took = time.monotonic() - t0
+    finally:
+        end(rec)
+    assert rec.returncode == 0, (tmp_path / "recorder.log").read_text()[-3000:]
+    assert took < 60.0, took
+    out = json.loads(summary.read_text())
+    assert out["after_stop"] > 0 and out["dropped_at_exit"] == 0, out  # the rest counted, what it took recorded
+    received = out["counters"]["received"]["measurement"]
+    # every put is accounted for: received (and rejected), dropped by the full queue, or after the stop
+    assert received + out["dropped"] + out["after_stop"] <= sent, (received, out["dropped"], out["after_stop"], sent)
+    assert out["counters"]["rejected"]["measurement"] == received - 1 and out["messages"] == 1
 
 
 def _rss_mb(pid: int) -> float:
