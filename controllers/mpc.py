@@ -171,8 +171,9 @@ class _Problem:
                  comfort_quadratic: float = 20.0, unserved_penalty: float | None = None, throughput_cost: float = 0.05,
                  smooth_weight: float = 1e-3, tracking_weight: float = 0.02, cf_epsilon_k: float = 0.1,
                  cf_scale: float = 20.0, steps: list[int] | None = None, input_weight: float = 0.0,
-                 energy: str = "kwh"):
+                 energy: str = "kwh", island_budget: bool = False):
         self.params, self.h, self.integrated = params, int(horizon), integrated
+        self.island_budget = island_budget and not integrated
         self.comfort = comfort
         if comfort == "criticality":
             solver = "ipopt"  # the paper's comfort factor is not convex
@@ -202,6 +203,8 @@ class _Problem:
                        ("P", (K + 1,)), ("g", (K,)), ("imp", (K,)), ("exp", (K,)), ("curt", (K,)), ("shed", (K,))]
         if exact:
             blocks += [("mdot", (n, K))]
+        if self.island_budget:
+            blocks += [("over", (1,))]
         xs, self.slices, off = [], {}, 0
         for name, shape in blocks:
             size = int(np.prod(shape))
@@ -218,6 +221,8 @@ class _Problem:
               "qref": sym("qref", n * K), "tout": sym("tout", K), "oashare": sym("oashare", K),
               "latcoef": sym("latcoef", n * K), "wE": sym("wE"), "wc": sym("wc"),
               "eterm": sym("eterm", K + 1), "active": sym("active", K), "tset": sym("tset")}
+        if self.island_budget:
+            pp.update(island=sym("island", K), budget=sym("budget"), overw=sym("overw"))
         self.pnames = list(pp)
         pvec = ca.vertcat(*pp.values())
         tref = ca.reshape(pp["tref"], n, K)
@@ -317,6 +322,11 @@ class _Problem:
             # mean over the horizon ("priced": same scale, but cooling moves to the cheap hours)
             weight = hk_dm if energy == "kwh" else hk_dm * pp["price"] / (ca.sum1(pp["price"]) / K + 1e-9)
             cost += pp["wE"] * ca.dot(weight, hvac)
+            if self.island_budget:
+                # the island's budget: the HVAC energy over the announced outage's intervals beyond what the
+                # battery can carry ("over", >= 0) comes from the generator, weighed at ``overw`` grid kWh each
+                add("island", ca.dot(hk_dm * pp["island"], hvac) - v["over"] - pp["budget"])  # <= 0
+                cost += pp["wE"] * pp["overw"] * v["over"]
             if comfort == "tracking":
                 # the textbook linear-quadratic objective (tests against LQR theory use it)
                 w = ca.DM(cr)
@@ -431,7 +441,7 @@ class _Problem:
                 lo.append(np.tile(data["lower"], (n, 1)).reshape(-1, order="F")), hi.append(np.full(size, np.inf))
             elif name in ("qlo", "u_min"):
                 lo.append(np.zeros(size)), hi.append(np.full(size, np.inf))
-            elif name in ("qhi", "u_max", "z_le_p", "z_le_on", "g_le"):
+            elif name in ("qhi", "u_max", "z_le_p", "z_le_on", "g_le", "island"):
                 lo.append(np.full(size, -np.inf)), hi.append(np.zeros(size))
             elif name == "z_ge":
                 lo.append(np.full(size, -ds.rated_kw)), hi.append(np.full(size, np.inf))
@@ -452,6 +462,8 @@ class _Problem:
         ub = {"T": np.full((n, K + 1), inf), "Q": np.full((n, K), inf), "shi": np.full((n, K), inf),
               "slo": np.full((n, K), inf)}
         lb["T"][:, 0] = ub["T"][:, 0] = data["t0"]
+        if self.island_budget:
+            lb["over"], ub["over"] = np.zeros(1), np.full(1, inf)
         if self.solver == "ipopt":
             lb["mdot"] = np.tile(p.hvac.flow_lo[:, None], (1, K))
             ub["mdot"] = np.tile(p.hvac.flow_hi[:, None], (1, K))
@@ -492,6 +504,9 @@ class _Problem:
                 "wE": data.get("w_e", 0.5), "wc": data.get("w_c", 0.5),
                 "eterm": self._eterm(data), "active": data.get("active", np.ones(self.K)),
                 "tset": data.get("tset", 24.0)}
+        if self.island_budget:
+            vals.update(island=islanded.astype(float), budget=data.get("island_budget_kwh", 0.0),
+                        overw=data.get("island_weight", 1.0))
         return np.concatenate([np.atleast_1d(np.asarray(vals[k], float)).reshape(-1) for k in self.pnames])
 
     def _eterm(self, data: dict) -> np.ndarray:
@@ -905,6 +920,9 @@ class HvacEmpc(_MpcBase):
     w_E, but the eMPC then moves cooling to the cheap hours, which the paper's eMPC cannot).
 
     ``set_weights(w_e, w_c)`` changes the parameters of the built problem: no rebuild.
+    ``island_budget=True`` (an extension for announced outages): the HVAC energy it plans over the forecast's
+    islanded slots beyond a budget (``set_island_budget``: what the battery can carry of it) is weighed as
+    the generator's: at its marginal fuel cost relative to the horizon's mean price, in grid kWh.
     The battery and the generator follow the rule baseline's rules (``battery="rule"``) or stay idle
     (``battery="idle"``); a learning agent replaces them in scenario 2.
     """
@@ -913,9 +931,11 @@ class HvacEmpc(_MpcBase):
     horizon_h = 6.0
 
     def __init__(self, horizon: int | None = None, w_e: float = 0.5, w_c: float = 0.5, comfort: str | None = None,
-                 battery: str = "rule", energy: str = "kwh", **kw):
+                 battery: str = "rule", energy: str = "kwh", island_budget: bool = False, **kw):
         super().__init__(horizon=horizon, comfort=comfort, **kw)
         self.set_weights(w_e, w_c)
+        self.island_budget = bool(island_budget)
+        self.island_budget_kwh = 0.0
         if battery not in ("rule", "idle"):
             raise ValueError(f"empc: battery must be 'rule' or 'idle', got {battery!r}")
         if energy not in ("kwh", "priced"):
@@ -929,12 +949,18 @@ class HvacEmpc(_MpcBase):
                 raise ValueError(f"empc: {name} must be in [0, 1], got {v!r}")
         self.w_e, self.w_c = float(w_e), float(w_c)
 
+    def set_island_budget(self, kwh: float) -> None:
+        """The HVAC energy the battery can carry through the announced outage (``island_budget``). [kWh]"""
+        if not (math.isfinite(kwh) and kwh >= 0.0):
+            raise ValueError(f"empc: the island budget must be a finite number of kWh >= 0, got {kwh!r}")
+        self.island_budget_kwh = float(kwh)
+
     def _build(self, scenario: Scenario) -> _Problem:
         comfort = self.comfort_choice or scenario.comfort.objective
         return _Problem(self.model, self.horizon, integrated=False,
                         solver="ipopt" if comfort == "criticality" else self.solver, comfort=comfort,
                         criticality=scenario.criticality, setpoint_c=scenario.comfort.setpoint_c,
-                        comfort_weight=self.comfort_weight, energy=self.energy)
+                        comfort_weight=self.comfort_weight, energy=self.energy, island_budget=self.island_budget)
 
     def airflows(self, observation: Observation, forecast: Forecast) -> np.ndarray:
         """The zone airflows for this slot with the current weights. [kg/s]"""
@@ -945,6 +971,10 @@ class HvacEmpc(_MpcBase):
             self.plan = None
         data = self._data(observation, forecast, H)
         data["w_e"], data["w_c"] = self.w_e, self.w_c
+        if self.island_budget:
+            mean_price = max(float(np.mean(forecast.price_rs_per_kwh[:H])), 1e-9)
+            data["island_budget_kwh"] = self.island_budget_kwh
+            data["island_weight"] = dgen.marginal_fuel_cost_rs_per_kwh(self.model.diesel) / mean_price
         res, it, _ = self._solve(data, H)
         if res is None or not res.ok:
             self.fallbacks += 1

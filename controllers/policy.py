@@ -48,7 +48,8 @@ def combo_empc(cfg: TaskConfig):
     from .mpc import HvacEmpc
 
     w = cfg.w_c_initial
-    return HvacEmpc(horizon=cfg.empc_horizon, w_e=1.0 - w, w_c=w, battery="idle", energy=cfg.empc_energy)
+    return HvacEmpc(horizon=cfg.empc_horizon, w_e=1.0 - w, w_c=w, battery="idle", energy=cfg.empc_energy,
+                    island_budget=cfg.empc_island_budget)
 
 
 class EnvPolicy(Controller):

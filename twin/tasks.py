@@ -166,6 +166,13 @@ class TaskConfig:
     started; the set still runs for what the battery cannot carry at the minimum airflows. ``none``: the
     action maps of the agents shipped before it. [-]"""
 
+    empc_island_budget: bool = False
+    """combo: the eMPC plans the HVAC within the island's energy budget: the HVAC energy over the announced
+    outage's slots in its horizon beyond what the battery can carry (its usable energy when the outage starts,
+    less the outage's forecast non-HVAC need: :meth:`ComboTask.island_budget_kwh`) is weighed at the
+    generator's marginal fuel cost (``controllers.mpc.HvacEmpc``'s ``island_budget``). With it, a priced eMPC
+    is not also told an islanded kWh costs the fuel (:func:`islanded_priced`). [-]"""
+
     def __post_init__(self) -> None:
         for name, allowed in (("task", ("pure", "combo")), ("layout", ("central", "zone")),
                               ("features", ("paper", "rich")), ("reward", ("paper", "env")),
@@ -495,11 +502,12 @@ class Task:
         """(B,) the announced outage's hours still to come (:func:`outage_hours_left`), just before the outlook."""
         return exo[:, -(2 + len(OUTAGE_HVAC_KW))]
 
-    def _outage(self, ctx: Context) -> tuple[np.ndarray, np.ndarray]:
+    def _outage(self, ctx: Context, hvac_kw=None) -> tuple[np.ndarray, np.ndarray]:
         """(slots until the next announced outage (B,), its forecast energy need at the bus (B,) [kWh]) with
-        the HVAC at the last slot's power, times ``outage_reserve_margin``."""
+        the HVAC at ``hvac_kw`` (default: the last slot's power), times ``outage_reserve_margin``."""
         tab = ctx.exo[:, -(1 + len(OUTAGE_HVAC_KW)):]
-        return tab[:, 0], outage_need_kwh(tab, ctx.hvac_kw) * self.cfg.outage_reserve_margin
+        hvac = ctx.hvac_kw if hvac_kw is None else hvac_kw
+        return tab[:, 0], outage_need_kwh(tab, hvac) * self.cfg.outage_reserve_margin
 
     def islanded_hvac_cap_kw(self, ctx: Context) -> tuple[np.ndarray, np.ndarray]:
         """(the HVAC power the battery can carry to the announced outage's end (B,), the HVAC power the
@@ -589,7 +597,13 @@ class Task:
         if grid.all():
             return np.zeros(len(grid))
         net = s[:, _IX["non_hvac"]] + self._hvac_kw_of(ctx)(flow) - s[:, _IX["pv"]]
-        need = self._outage(ctx)[1] if self.cfg.outage_reserve else None
+        need = None
+        if self.cfg.outage_reserve:
+            hvac = ctx.hvac_kw
+            if self.cfg.empc_island_budget or self.cfg.outage_hvac_cap == "energy":
+                # the HVAC is planned (or held) within what the battery carries to the outage's end
+                hvac = np.minimum(hvac, self.islanded_hvac_cap_kw(ctx)[0])
+            need = self._outage(ctx, hvac)[1]
         return generator_rule_kw(ctx.soc, grid, net, self.params, need_kwh=need)
 
     # ---- reward ----
@@ -766,6 +780,7 @@ class ComboTask(Task):
         a = self.actions(action)[:, 0, :]
         nb = a.shape[0]
         flow = np.empty((nb, self.n))
+        budget = self.island_budget_kwh(ctx) if c.empc_island_budget else None
         for b in range(nb):
             if c.w_c_mode == "absolute":
                 raw = c.w_c_min + 0.5 * (a[b, 1] + 1.0) * (c.w_c_max - c.w_c_min)
@@ -777,7 +792,9 @@ class ComboTask(Task):
             empc = self.empcs[b]
             empc.set_weights(1.0 - w, w)
             obs, fc = ctx.views(b)
-            if c.outage_reserve and c.empc_energy == "priced":
+            if c.empc_island_budget:
+                empc.set_island_budget(float(budget[b]))
+            elif c.outage_reserve and c.empc_energy == "priced":
                 fc = islanded_priced(fc, self.params)
             if hasattr(empc, "airflows"):  # the eMPC's airflows only: the agent runs the battery
                 flow[b] = np.asarray(empc.airflows(obs, fc), float)
@@ -785,6 +802,19 @@ class ComboTask(Task):
                 flow[b] = np.asarray(empc.act(obs, fc).flow_kg_s, float)
         flow = self._islanded_flows(flow, ctx)
         return flow, self._battery_kw(a[:, 0], ctx), self._generator_kw(flow, ctx)
+
+    def island_budget_kwh(self, ctx: Context) -> np.ndarray:
+        """(B,) the HVAC energy the battery can carry through the next announced outage [kWh]: its usable
+        energy when the outage starts (the SOC now if islanded, else at least what the outage reserve holds
+        for it, with ``outage_reserve``) less the outage's forecast need with the HVAC off; 0 if none."""
+        n, need = self._outage(ctx)
+        soc = np.asarray(ctx.soc, float)
+        if self.cfg.outage_reserve:
+            ahead = np.isfinite(n) & (n >= 1)
+            target = outage_reserve_soc(np.zeros_like(n), need, self.params, self.cfg.outage_reserve_ramp_kw)
+            soc = np.where(ahead, np.maximum(soc, target), soc)
+        base = ctx.exo[:, -len(OUTAGE_HVAC_KW)]  # the need with the HVAC at 0 kW
+        return np.where(np.isfinite(n), np.maximum(usable_kwh(soc, self.params) - base, 0.0), 0.0)
 
     def _rewards(self, res):
         c = self.cfg
