@@ -83,3 +83,21 @@ def test_an_island_budget_is_a_finite_number_of_kwh():
     for bad in (-1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="island budget"):
             e.set_island_budget(bad)
+
+
+def test_with_a_planned_budget_the_generator_spares_the_battery_only_for_the_non_hvac_need(outage):
+    from drl_fakes import FakeEmpc
+
+    ctxs = {}
+    for on in (False, True):
+        env = MicrogridEnv(outage, split="test", task="combo", outage_reserve=True, empc_island_budget=on,
+                           empc_factory=lambda cfg: FakeEmpc(cfg))
+        task, core = env.core.task, env.core
+        exo = np.concatenate([core._exo_rows([dt.date(2024, 5, 22)], 37)] * 2)  # 18:30, the outage's last slot
+        # SOC 0.28: 6.6 kWh left, short of the slot at the last slot's 7 kW of HVAC (7.4 kWh), enough for its
+        # non-HVAC need (3.9 kWh); SOC 0.06: short of even that
+        ctx = Context(np.full((2, 7), 25.0), np.array([0.28, 0.06]), np.full(2, 7.0), exo)
+        ctxs[on] = task._generator_kw(np.tile(task.flow_lo, (2, 1)), ctx)
+    assert ctxs[False][0] > 0.0  # without: the SOC is below 0.3 and the battery cannot carry that: spared
+    assert ctxs[True][0] == 0.0  # planned within its budget, the HVAC will not ask that: the battery carries it
+    assert ctxs[True][1] > 0.0 and ctxs[False][1] > 0.0

@@ -502,12 +502,11 @@ class Task:
         """(B,) the announced outage's hours still to come (:func:`outage_hours_left`), just before the outlook."""
         return exo[:, -(2 + len(OUTAGE_HVAC_KW))]
 
-    def _outage(self, ctx: Context, hvac_kw=None) -> tuple[np.ndarray, np.ndarray]:
+    def _outage(self, ctx: Context) -> tuple[np.ndarray, np.ndarray]:
         """(slots until the next announced outage (B,), its forecast energy need at the bus (B,) [kWh]) with
-        the HVAC at ``hvac_kw`` (default: the last slot's power), times ``outage_reserve_margin``."""
+        the HVAC at the last slot's power, times ``outage_reserve_margin``."""
         tab = ctx.exo[:, -(1 + len(OUTAGE_HVAC_KW)):]
-        hvac = ctx.hvac_kw if hvac_kw is None else hvac_kw
-        return tab[:, 0], outage_need_kwh(tab, hvac) * self.cfg.outage_reserve_margin
+        return tab[:, 0], outage_need_kwh(tab, ctx.hvac_kw) * self.cfg.outage_reserve_margin
 
     def islanded_hvac_cap_kw(self, ctx: Context) -> tuple[np.ndarray, np.ndarray]:
         """(the HVAC power the battery can carry to the announced outage's end (B,), the HVAC power the
@@ -597,13 +596,12 @@ class Task:
         if grid.all():
             return np.zeros(len(grid))
         net = s[:, _IX["non_hvac"]] + self._hvac_kw_of(ctx)(flow) - s[:, _IX["pv"]]
-        need = None
-        if self.cfg.outage_reserve:
-            hvac = ctx.hvac_kw
-            if self.cfg.empc_island_budget or self.cfg.outage_hvac_cap == "energy":
-                # the HVAC is planned (or held) within what the battery carries to the outage's end
-                hvac = np.minimum(hvac, self.islanded_hvac_cap_kw(ctx)[0])
-            need = self._outage(ctx, hvac)[1]
+        need = self._outage(ctx)[1] if self.cfg.outage_reserve else None
+        if need is not None and (self.cfg.empc_island_budget or self.cfg.outage_hvac_cap == "energy"):
+            # the HVAC is planned (or held) within what the battery carries to the outage's end: the battery is
+            # spared only if the non-HVAC need alone is more than it holds
+            base = ctx.exo[:, -len(OUTAGE_HVAC_KW)] * self.cfg.outage_reserve_margin
+            need = np.minimum(need, np.maximum(usable_kwh(ctx.soc, self.params), base))
         return generator_rule_kw(ctx.soc, grid, net, self.params, need_kwh=need)
 
     # ---- reward ----
