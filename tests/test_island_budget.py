@@ -94,9 +94,9 @@ def test_with_a_planned_budget_the_generator_spares_the_battery_only_for_the_non
                            empc_factory=lambda cfg: FakeEmpc(cfg))
         task, core = env.core.task, env.core
         exo = np.concatenate([core._exo_rows([dt.date(2024, 5, 22)], 37)] * 2)  # 18:30, the outage's last slot
-        # SOC 0.28: 6.6 kWh left, short of the slot at the last slot's 7 kW of HVAC (7.4 kWh), enough for its
-        # non-HVAC need (3.9 kWh); SOC 0.06: short of even that
-        ctx = Context(np.full((2, 7), 25.0), np.array([0.28, 0.06]), np.full(2, 7.0), exo)
+        # SOC 0.28: 6.6 kWh left, short of the slot at the last slot's 10 kW of HVAC (7.3 kWh), enough for its
+        # non-HVAC need (2.3 kWh); SOC 0.06: short of even that
+        ctx = Context(np.full((2, 7), 25.0), np.array([0.28, 0.06]), np.full(2, 10.0), exo)
         ctxs[on] = task._generator_kw(np.tile(task.flow_lo, (2, 1)), ctx)
     assert ctxs[False][0] > 0.0  # without: the SOC is below 0.3 and the battery cannot carry that: spared
     assert ctxs[True][0] == 0.0  # planned within its budget, the HVAC will not ask that: the battery carries it
