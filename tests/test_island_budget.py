@@ -10,7 +10,7 @@ import pytest
 from numpy.testing import assert_allclose
 
 from controllers.policy import combo_empc
-from twin.dispatch import outage_reserve_soc, usable_kwh
+from twin.dispatch import curtailed_flows, outage_reserve_soc, usable_kwh
 from twin.env import MicrogridEnv
 from twin.scenario import load_scenario
 from twin.tasks import Context
@@ -97,7 +97,9 @@ def test_with_a_planned_budget_the_generator_spares_the_battery_only_for_the_non
         # SOC 0.28: 6.6 kWh left, short of the slot at the last slot's 10 kW of HVAC (7.3 kWh), enough for its
         # non-HVAC need (2.3 kWh); SOC 0.06: short of even that
         ctx = Context(np.full((2, 7), 25.0), np.array([0.28, 0.06]), np.full(2, 10.0), exo)
-        ctxs[on] = task._generator_kw(np.tile(task.flow_lo, (2, 1)), ctx)
+        # airflows that draw 5 kW: a net load of 9.6 kW, above the set's 7.5 kW minimum, within the battery's power
+        flow = curtailed_flows(np.tile(task.flow_hi, (2, 1)), task.flow_lo, np.full(2, 5.0), task._hvac_kw_of(ctx))
+        ctxs[on] = task._generator_kw(flow, ctx)
     assert ctxs[False][0] > 0.0  # without: the SOC is below 0.3 and the battery cannot carry that: spared
     assert ctxs[True][0] == 0.0  # planned within its budget, the HVAC will not ask that: the battery carries it
     assert ctxs[True][1] > 0.0 and ctxs[False][1] > 0.0
