@@ -93,13 +93,14 @@ def test_with_a_planned_budget_the_generator_spares_the_battery_only_for_the_non
         env = MicrogridEnv(outage, split="test", task="combo", outage_reserve=True, empc_island_budget=on,
                            empc_factory=lambda cfg: FakeEmpc(cfg))
         task, core = env.core.task, env.core
-        exo = np.concatenate([core._exo_rows([dt.date(2024, 5, 22)], 37)] * 2)  # 18:30, the outage's last slot
-        # SOC 0.28: 6.6 kWh left, short of the slot at the last slot's 10 kW of HVAC (7.3 kWh), enough for its
-        # non-HVAC need (2.3 kWh); SOC 0.06: short of even that
-        ctx = Context(np.full((2, 7), 25.0), np.array([0.28, 0.06]), np.full(2, 10.0), exo)
-        # airflows that draw 5 kW: a net load of 9.6 kW, above the set's 7.5 kW minimum, within the battery's power
-        flow = curtailed_flows(np.tile(task.flow_hi, (2, 1)), task.flow_lo, np.full(2, 5.0), task._hvac_kw_of(ctx))
+        exo = np.concatenate([core._exo_rows([dt.date(2024, 5, 22)], k) for k in (37, 37, 35)])
+        # 18:30, the outage's last slot, SOC 0.28: 6.6 kWh left, short of the slot at the last slot's 10 kW of
+        # HVAC (7.3 kWh), enough for its non-HVAC need (2.3 kWh); SOC 0.06: short of even that; 17:30 at SOC
+        # 0.28: short of the non-HVAC need of the outage's last 1.5 h (9.7 kWh)
+        ctx = Context(np.full((3, 7), 25.0), np.array([0.28, 0.06, 0.28]), np.full(3, 10.0), exo)
+        # airflows that draw 5 kW: a net load above the set's 7.5 kW minimum, within the battery's power
+        flow = curtailed_flows(np.tile(task.flow_hi, (3, 1)), task.flow_lo, np.full(3, 5.0), task._hvac_kw_of(ctx))
         ctxs[on] = task._generator_kw(flow, ctx)
     assert ctxs[False][0] > 0.0  # without: the SOC is below 0.3 and the battery cannot carry that: spared
     assert ctxs[True][0] == 0.0  # planned within its budget, the HVAC will not ask that: the battery carries it
-    assert ctxs[True][1] > 0.0 and ctxs[False][1] > 0.0
+    assert np.all(ctxs[True][1:] > 0.0) and np.all(ctxs[False][1:] > 0.0)
