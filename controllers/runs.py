@@ -322,14 +322,19 @@ def outage_reserve_default(scenario) -> bool:
     return bool(sc.outages) and bool(sc.forecast.outages_announced)
 
 
-def outage_task_defaults(task: str, scenarios) -> dict:
+def outage_task_defaults(agent: str, scenarios) -> dict:
     """The task options a trainer defaults to where any of ``scenarios`` announces outages: the outage reserve
-    (every task), and for Combo the outage's length in the observation (``outage_features``: on kolkata-outage's
-    validation days it lowered both Combos' scores and raised DDPG's and TD3's, one seed each;
-    docs/learning.md). Elsewhere none: the task of every agent trained without outages."""
+    (every agent); for the Combos also the outage's length in the observation (``outage_features``) and the
+    eMPC's island budget (``empc_island_budget``), and for Combo on the priced eMPC the islanded HVAC held to
+    the battery's power (``outage_hvac_cap="power"``). Each was chosen on kolkata-outage's validation days
+    (docs/learning.md); for DDPG and TD3 neither the outage's length nor either cap scored lower there.
+    Elsewhere none: the task of every agent trained without outages."""
     if not any(outage_reserve_default(s) for s in scenarios):
         return {}
-    return {"task_outage_reserve": True, "task_outage_features": task == "combo"}
+    if agent_task(agent)[1] != "combo":
+        return {"task_outage_reserve": True, "task_outage_features": False}
+    return {"task_outage_reserve": True, "task_outage_features": True, "task_empc_island_budget": True,
+            "task_outage_hvac_cap": "power" if agent == "combo-priced" else "none"}
 
 
 def run_train(agent: str = "ddpg", scenario: str = "kolkata-summer", episodes: int | None = None, seed: int = 1,
@@ -337,8 +342,7 @@ def run_train(agent: str = "ddpg", scenario: str = "kolkata-summer", episodes: i
               test_days: int | None = None, empc_factory=None, on_eval=None, **overrides) -> dict:
     """Train ``agent`` (ddpg, td3, combo or combo-priced) and write the run folder ``out``; returns the summary
     dict (with the trained ``actor``). ``overrides``: hyperparameters by name, task fields as ``task_<name>``
-    (they win over the agent's own task fields; ``task_outage_reserve`` and ``task_outage_features`` default
-    to :func:`outage_task_defaults`)."""
+    (they win over the agent's own task fields; the outage options default to :func:`outage_task_defaults`)."""
     import importlib
 
     module, task, task_fields = agent_task(agent)
@@ -348,7 +352,7 @@ def run_train(agent: str = "ddpg", scenario: str = "kolkata-summer", episodes: i
         module = algo
     alg = importlib.import_module(f"{__package__}.{module}")
     over = {f"task_{k}": v for k, v in task_fields.items()}
-    over.update(outage_task_defaults(task, (scenario, *(overrides.get("seasons") or ()))))
+    over.update(outage_task_defaults(agent, (scenario, *(overrides.get("seasons") or ()))))
     over.update({k: v for k, v in overrides.items() if v is not None})
     if episodes is not None:
         over["episodes"] = episodes

@@ -46,11 +46,19 @@ def test_shipped_checkpoint_is_the_one_its_record_describes(folder: Path):
         from controllers.runs import validation_buildings
 
         hp = cfg["hyperparameters"]
-        assert rec["training"]["validation_dates"] == {
-            b.name: [d.isoformat() for d in b.validation_days]
-            for b in validation_buildings(sc, hp["buildings"], hp["seasons"])}
+        now = {b.name: [d.isoformat() for d in b.validation_days]
+               for b in validation_buildings(sc, hp["buildings"], hp["seasons"])}
+        # a day that moved from a season's training days to its validation days after the training is named
+        added = rec["training"].get("validation_days_added_since", {})
+        assert {b: sorted(set(d) | set(added.get(b, []))) for b, d in rec["training"]["validation_dates"].items()} \
+            == {b: sorted(d) for b, d in now.items()}
     else:
-        assert rec["training"]["validation_dates"] in ([], rec["validation"]["dates"])
+        # selected on the scenario's validation days; or, for an actor trained before days moved from its
+        # training days to validation, on the others, with the moved days named (its score there is in-sample)
+        selected_on, now = rec["training"]["validation_dates"], rec["validation"]["dates"]
+        moved = sorted(set(now) - set(selected_on))
+        assert selected_on in ([], now) or (set(selected_on) < set(now)
+                                            and rec["validation"].get("in_training") == moved), (selected_on, now)
     assert cfg["state_version"] == 5 and cfg["hyperparameters"]["scenario"] == rec["scenario"]
 
 

@@ -91,12 +91,15 @@ def test_training_on_announced_outages_turns_the_reserve_on(outage):
     assert not outage_reserve_default(outage.with_overrides(forecast={"outages_announced": False}))
 
 
-def test_outage_task_defaults_turn_the_reserve_on_everywhere_and_the_outage_length_for_combo_only(outage):
+def test_outage_task_defaults_turn_the_reserve_on_everywhere_and_the_combos_outage_options(outage):
     from controllers.runs import outage_task_defaults
 
-    assert outage_task_defaults("combo", ("kolkata-summer", outage)) == {"task_outage_reserve": True,
-                                                                         "task_outage_features": True}
-    assert outage_task_defaults("pure", (outage,)) == {"task_outage_reserve": True, "task_outage_features": False}
+    combo = {"task_outage_reserve": True, "task_outage_features": True, "task_empc_island_budget": True,
+             "task_outage_hvac_cap": "none"}
+    assert outage_task_defaults("combo", ("kolkata-summer", outage)) == combo
+    assert outage_task_defaults("combo-priced", (outage,)) == {**combo, "task_outage_hvac_cap": "power"}
+    for pure in ("ddpg", "td3"):
+        assert outage_task_defaults(pure, (outage,)) == {"task_outage_reserve": True, "task_outage_features": False}
     assert outage_task_defaults("combo", ("kolkata-summer", "paper")) == {}
 
 
@@ -176,6 +179,9 @@ def test_combos_priced_empc_sees_an_announced_outages_kwh_at_the_fuel_cost(outag
 
 
 def test_shipped_outage_agents_learned_with_the_reserve_and_the_others_without():
+    """The kolkata-outage agents (and the family trained with its season among others) learned with the outage
+    reserve, every other agent without; each kolkata-outage agent with the outage options its trainer defaults
+    to."""
     import json
 
     from controllers.drl import CHECKPOINTS
@@ -188,3 +194,9 @@ def test_shipped_outage_agents_learned_with_the_reserve_and_the_others_without()
     assert "family-seasons/ddpg" in seasons
     for k, task in configs.items():
         assert task.get("outage_reserve", False) == (k in outage | seasons), k
+    # the kolkata-outage agents learned with what `cotwin train` now defaults to there: they are what it makes
+    from controllers.runs import outage_task_defaults
+
+    for k in outage:
+        for name, value in outage_task_defaults(k.split("/")[1], ("kolkata-outage",)).items():
+            assert configs[k].get(name.removeprefix("task_"), False) == value, (k, name)
