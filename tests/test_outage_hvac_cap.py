@@ -157,6 +157,14 @@ def test_the_budgeted_empc_saves_its_cooling_for_what_the_battery_carries(outage
     assert_allclose(with_[:18, 3:], without[:18, 3:], rtol=0, atol=1e-4)  # to the QP solver's tolerance
 
 
+def test_the_island_budget_needs_an_empc_that_takes_one(outage):
+    from drl_fakes import FakeEmpc
+
+    with pytest.raises(ValueError, match="empc_island_budget.*FakeEmpc"):
+        MicrogridEnv(outage, split="test", task="combo", empc_island_budget=True,
+                     empc_factory=lambda cfg: FakeEmpc(cfg)).reset(options={"date": "2024-05-22"})
+
+
 def test_an_island_budget_is_a_finite_number_of_kwh():
     from controllers.mpc import HvacEmpc
 
@@ -167,12 +175,10 @@ def test_an_island_budget_is_a_finite_number_of_kwh():
 
 
 def test_with_a_planned_budget_the_generator_spares_the_battery_only_for_the_non_hvac_need(outage):
-    from drl_fakes import FakeEmpc
-
     ctxs = {}
     for on in (False, True):
         env = MicrogridEnv(outage, split="test", task="combo", outage_reserve=True, empc_island_budget=on,
-                           empc_factory=lambda cfg: FakeEmpc(cfg))
+                           empc_factory=combo_empc)
         task, core = env.core.task, env.core
         exo = np.concatenate([core._exo_rows([dt.date(2024, 5, 22)], k) for k in (37, 37, 35)])
         # 18:30, the outage's last slot, SOC 0.28: 6.6 kWh left, short of the slot at the last slot's 10 kW of

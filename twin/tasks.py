@@ -165,7 +165,6 @@ class TaskConfig:
     (``energy``; :meth:`Task.islanded_hvac_cap_kw`). A deferrable load is curtailed before the generator is
     started; the set still runs for what the battery cannot carry at the minimum airflows. ``none``: the
     action maps of the agents shipped before it. [-]"""
-
     empc_island_budget: bool = False
     """combo: the eMPC plans the HVAC within the island's energy budget: the HVAC energy over the announced
     outage's slots in its horizon beyond what the battery can carry (its usable energy when the outage starts,
@@ -502,6 +501,10 @@ class Task:
         """(B,) the announced outage's hours still to come (:func:`outage_hours_left`), just before the outlook."""
         return exo[:, -(2 + len(OUTAGE_HVAC_KW))]
 
+    def _outage_base_kwh(self, exo: np.ndarray) -> np.ndarray:
+        """(B,) the announced outage's forecast need at the bus with the HVAC off (the outlook's first need). [kWh]"""
+        return exo[:, -len(OUTAGE_HVAC_KW)]
+
     def _outage(self, ctx: Context) -> tuple[np.ndarray, np.ndarray]:
         """(slots until the next announced outage (B,), its forecast energy need at the bus (B,) [kWh]) with
         the HVAC at the last slot's power, times ``outage_reserve_margin``."""
@@ -600,7 +603,7 @@ class Task:
         if need is not None and (self.cfg.empc_island_budget or self.cfg.outage_hvac_cap == "energy"):
             # the HVAC is planned (or held) within what the battery carries to the outage's end: the battery is
             # spared only if the non-HVAC need alone is more than it holds
-            base = ctx.exo[:, -len(OUTAGE_HVAC_KW)] * self.cfg.outage_reserve_margin
+            base = self._outage_base_kwh(ctx.exo) * self.cfg.outage_reserve_margin
             need = np.minimum(need, np.maximum(usable_kwh(ctx.soc, self.params), base))
         return generator_rule_kw(ctx.soc, grid, net, self.params, need_kwh=need)
 
@@ -751,7 +754,12 @@ class ComboTask(Task):
     def reset(self, batch: int, seed: int | None = None) -> None:
         super().reset(batch, seed)
         while len(self.empcs) < batch:
-            self.empcs.append(self._make_empc())
+            e = self._make_empc()
+            if self.cfg.empc_island_budget and not hasattr(e, "set_island_budget"):
+                raise ValueError(f"task.empc_island_budget needs an eMPC that takes an island budget "
+                                 f"(set_island_budget: controllers.mpc.HvacEmpc(island_budget=True)), got "
+                                 f"{type(e).__name__}")
+            self.empcs.append(e)
         for e in self.empcs[:batch]:
             e.reset(self.scenario, seed)
         self.w_c = np.full(batch, self.cfg.w_c_initial)
@@ -811,7 +819,7 @@ class ComboTask(Task):
             ahead = np.isfinite(n) & (n >= 1)
             target = outage_reserve_soc(np.zeros_like(n), need, self.params, self.cfg.outage_reserve_ramp_kw)
             soc = np.where(ahead, np.maximum(soc, target), soc)
-        base = ctx.exo[:, -len(OUTAGE_HVAC_KW)]  # the need with the HVAC at 0 kW
+        base = self._outage_base_kwh(ctx.exo)
         return np.where(np.isfinite(n), np.maximum(usable_kwh(soc, self.params) - base, 0.0), 0.0)
 
     def _rewards(self, res):
