@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .battery import _power_for_delta_kw, feasible_power_kw, stored_energy_kwh
+from .battery import _power_for_delta_kw, deliverable_kwh, energy_bounds_kwh, feasible_power_kw, stored_energy_kwh
 from .hvac import hvac_power_kw, outdoor_air_share
 from .moisture import coil_latent_kw, default_zone_humidity_kg_kg
 
@@ -65,7 +65,7 @@ def usable_kwh(soc, params) -> np.ndarray:
     self-discharge, at the discharge efficiency), vectorised."""
     bt = params.battery
     e_free = stored_energy_kwh(np.asarray(soc, float) * bt.capacity_kwh, 0.0, 0.0, bt, float(params.slot_s))
-    return bt.discharge_efficiency * (e_free - bt.soc_min * bt.capacity_kwh)
+    return deliverable_kwh(e_free - energy_bounds_kwh(bt)[0], bt)
 
 
 def deliverable_kw(soc, params) -> np.ndarray:

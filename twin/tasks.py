@@ -519,12 +519,16 @@ class Task:
         (:func:`outage_outlook`'s table, interpolated backwards) equals the battery's usable energy: 0 if the
         non-HVAC load alone needs more, the table's last power if even that fits. The second is the
         battery's deliverable power less this slot's non-HVAC load net of PV, at least 0."""
+        return self._steady_hvac_kw(ctx), self._deliverable_hvac_kw(ctx)
+
+    def _steady_hvac_kw(self, ctx: Context) -> np.ndarray:
         tab = ctx.exo[:, -(1 + len(OUTAGE_HVAC_KW)):]
         energy = usable_kwh(ctx.soc, self.params)
-        steady = np.array([np.interp(e, row, OUTAGE_HVAC_KW) for e, row in zip(energy, tab[:, 1:], strict=True)])
+        return np.array([np.interp(e, row, OUTAGE_HVAC_KW) for e, row in zip(energy, tab[:, 1:], strict=True)])
+
+    def _deliverable_hvac_kw(self, ctx: Context) -> np.ndarray:
         s = ctx.exo
-        now = np.maximum(deliverable_kw(ctx.soc, self.params) - (s[:, _IX["non_hvac"]] - s[:, _IX["pv"]]), 0.0)
-        return steady, now
+        return np.maximum(deliverable_kw(ctx.soc, self.params) - (s[:, _IX["non_hvac"]] - s[:, _IX["pv"]]), 0.0)
 
     def _hvac_kw_of(self, ctx: Context) -> Callable:
         """airflows (B, n) -> the HVAC's expected power (B,) [kW] at the zones' state now
@@ -539,8 +543,10 @@ class Task:
         islanded = ctx.exo[:, _IX["grid"]] <= 0.5
         if self.cfg.outage_hvac_cap == "none" or not islanded.any():
             return flow
-        steady, now = self.islanded_hvac_cap_kw(ctx)
-        cap = np.where(islanded, np.minimum(steady, now) if self.cfg.outage_hvac_cap == "energy" else now, np.inf)
+        cap = self._deliverable_hvac_kw(ctx)
+        if self.cfg.outage_hvac_cap == "energy":  # the steady cap's table look-up only where it is asked for
+            cap = np.minimum(cap, self._steady_hvac_kw(ctx))
+        cap = np.where(islanded, cap, np.inf)
         return curtailed_flows(flow, self.flow_lo, cap, self._hvac_kw_of(ctx))
 
     def observe(self, ctx: Context) -> np.ndarray:
